@@ -1,1 +1,17 @@
-fn main() {}
+//! `ofvl`: the command line of the visual localization service.
+//!
+//! Every subcommand lives in its own module under `cli/`; this file only parses arguments
+//! and dispatches. Library crates (`ofvl-model`, `ofvl-registry`) do the work.
+
+use clap::Parser;
+
+mod cli;
+
+// candle faults pages on every large temporary with glibc malloc; mimalloc makes training
+// steps 1.2-1.9x faster on this machine's kind (FACTS.md).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+fn main() -> anyhow::Result<()> {
+    cli::Cli::parse().run()
+}

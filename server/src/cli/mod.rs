@@ -1,0 +1,27 @@
+//! Argument parsing for every `ofvl` subcommand.
+
+use clap::{Parser, Subcommand};
+
+mod serve;
+
+/// Visual localization across many scenes with one shared network (OFVL-MS).
+#[derive(Parser)]
+#[command(name = "ofvl", version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the HTTP localization service.
+    Serve(serve::ServeArgs),
+}
+
+impl Cli {
+    pub fn run(self) -> anyhow::Result<()> {
+        match self.command {
+            Command::Serve(args) => serve::run(&args),
+        }
+    }
+}

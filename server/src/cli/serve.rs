@@ -1,0 +1,55 @@
+//! `ofvl serve`: the HTTP service.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::Context;
+use ofvl_server::http::{self, AccessPolicy, AppState, Limits, Metrics};
+
+#[derive(clap::Args)]
+pub struct ServeArgs {
+    /// Address to listen on.
+    #[arg(long, env = "OFVL_ADDR", default_value = "127.0.0.1:8080")]
+    addr: SocketAddr,
+    /// Folder of the embedded default: SQLite catalogue and blob folder live here.
+    #[arg(long, env = "OFVL_DATA", default_value = "data")]
+    data: PathBuf,
+    /// Bearer token that state-changing requests must carry; unset leaves the service open.
+    #[arg(long, env = "OFVL_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// Require the token for read requests too.
+    #[arg(long, env = "OFVL_GUARD_READS")]
+    guard_reads: bool,
+}
+
+pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .init();
+    if args.token.is_none() {
+        tracing::warn!("no --token set: state-changing endpoints are open to anyone");
+    }
+    std::fs::create_dir_all(&args.data)
+        .with_context(|| format!("creating data folder {}", args.data.display()))?;
+    let state = Arc::new(AppState {
+        access: AccessPolicy { token: args.token.clone(), guard_reads: args.guard_reads },
+        limits: Limits::default(),
+        metrics: Metrics::default(),
+    });
+    let runtime = tokio::runtime::Runtime::new()?;
+    runtime.block_on(async {
+        let listener = tokio::net::TcpListener::bind(args.addr)
+            .await
+            .with_context(|| format!("binding {}", args.addr))?;
+        tracing::info!(addr = %listener.local_addr()?, "serving");
+        axum::serve(listener, http::router(state))
+            .with_graceful_shutdown(async {
+                let _ = tokio::signal::ctrl_c().await;
+            })
+            .await?;
+        anyhow::Ok(())
+    })
+}

@@ -1,0 +1,111 @@
+//! The HTTP API: routes, shared state and the middleware every request passes through
+//! (bearer-token guard, latency metrics, body limit, timeout).
+//!
+//! Handlers are thin: they parse the request, call into the registry or the model cache,
+//! and shape the JSON. Errors are `ApiError`, which renders one JSON shape.
+
+mod error;
+mod health;
+mod metrics;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::Router;
+use axum::extract::{MatchedPath, Request, State};
+use axum::http::{Method, header};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use tower_http::timeout::TimeoutLayer;
+
+pub use error::ApiError;
+pub use metrics::Metrics;
+
+/// Who may do what without a token.
+#[derive(Debug, Clone, Default)]
+pub struct AccessPolicy {
+    /// The bearer token state-changing requests must carry; `None` leaves the service open.
+    pub token: Option<String>,
+    /// Whether read requests need the token too.
+    pub guard_reads: bool,
+}
+
+/// Limits that protect the service from oversized or slow requests.
+#[derive(Debug, Clone)]
+pub struct Limits {
+    pub max_body_bytes: usize,
+    pub request_timeout: Duration,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits { max_body_bytes: 512 << 20, request_timeout: Duration::from_secs(120) }
+    }
+}
+
+/// Everything a handler can reach.
+pub struct AppState {
+    pub access: AccessPolicy,
+    pub limits: Limits,
+    pub metrics: Metrics,
+}
+
+pub fn router(state: Arc<AppState>) -> Router {
+    let timeout = state.limits.request_timeout;
+    Router::new()
+        .route("/healthz", get(health::healthz))
+        .route("/readyz", get(health::readyz))
+        .route("/metrics", get(health::metrics))
+        .layer(middleware::from_fn_with_state(state.clone(), require_token))
+        .layer(middleware::from_fn_with_state(state.clone(), record_latency))
+        .layer(TimeoutLayer::with_status_code(axum::http::StatusCode::GATEWAY_TIMEOUT, timeout))
+        .with_state(state)
+}
+
+/// Refuses requests that need the bearer token and lack it.
+async fn require_token(
+    State(state): State<Arc<AppState>>,
+    request: Request,
+    next: Next,
+) -> Result<Response, ApiError> {
+    let Some(token) = state.access.token.as_deref() else {
+        return Ok(next.run(request).await);
+    };
+    let reads = matches!(*request.method(), Method::GET | Method::HEAD | Method::OPTIONS);
+    let probe = matches!(request.uri().path(), "/healthz" | "/readyz");
+    if probe || (reads && !state.access.guard_reads) {
+        return Ok(next.run(request).await);
+    }
+    let presented = request
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "));
+    match presented {
+        Some(p) if constant_time_eq(p.as_bytes(), token.as_bytes()) => Ok(next.run(request).await),
+        _ => Err(ApiError::Unauthorized),
+    }
+}
+
+/// Compares secrets without an early exit, so timing does not leak the token's prefix.
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+async fn record_latency(
+    State(state): State<Arc<AppState>>,
+    request: Request,
+    next: Next,
+) -> impl IntoResponse {
+    let started = Instant::now();
+    let method = request.method().to_string();
+    let route = request
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_owned())
+        .unwrap_or_else(|| "unmatched".to_owned());
+    let response = next.run(request).await;
+    state.metrics.observe_request(&method, &route, response.status().as_u16(), started.elapsed());
+    response
+}
