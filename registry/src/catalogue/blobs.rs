@@ -33,7 +33,7 @@ impl Catalogue {
     /// half-deleted.
     pub(crate) async fn collectable_blobs(&self, now: i64) -> Result<Vec<(BlobId, u64)>> {
         let rows = sqlx::query(
-            "SELECT id, bytes FROM blobs b WHERE state = 'deleting' OR (pinned_until < $1 \
+            "SELECT id, bytes FROM blobs b WHERE state = 'deleting' OR (pinned_until <= $1 \
                AND NOT EXISTS (SELECT 1 FROM base_models m WHERE m.blob_id = b.id) \
                AND NOT EXISTS (SELECT 1 FROM scene_versions v WHERE v.blob_id = b.id)) \
              ORDER BY id",
@@ -71,7 +71,7 @@ impl Catalogue {
             lock_blob_row(&mut tx, id).await?;
             let claimed = sqlx::query(
                 "UPDATE blobs SET state = 'deleting' WHERE id = $1 AND (state = 'deleting' OR \
-                   (pinned_until < $2 \
+                   (pinned_until <= $2 \
                     AND NOT EXISTS (SELECT 1 FROM base_models m WHERE m.blob_id = $1) \
                     AND NOT EXISTS (SELECT 1 FROM scene_versions v WHERE v.blob_id = $1)))",
             )
@@ -110,14 +110,16 @@ pub(super) async fn lock_blob_row(tx: &mut Transaction<'static, Any>, id: &BlobI
 }
 
 /// Locks a blob about to gain a reference and returns its size and whether something already
-/// references it. Fails with [`Error::BlobCollected`] unless the blob is pinned or live, which
-/// is what makes a registration and the collector mutually exclusive.
+/// references it. Fails with [`Error::BlobCollected`] unless the row is `live`, which is what
+/// makes a registration and the collector mutually exclusive. The pin is dropped: from the
+/// commit on, the reference protects the blob, and once the reference goes the blob is garbage
+/// at once.
 pub(super) async fn lock_live_blob(
     tx: &mut Transaction<'static, Any>,
     id: &BlobId,
 ) -> Result<LockedBlob> {
     let row = sqlx::query(
-        "UPDATE blobs SET state = state WHERE id = $1 AND state = 'live' RETURNING bytes",
+        "UPDATE blobs SET pinned_until = 0 WHERE id = $1 AND state = 'live' RETURNING bytes",
     )
     .bind(id.as_str())
     .fetch_optional(&mut **tx)
