@@ -8,7 +8,9 @@ CREATE TABLE blobs (
     id           TEXT    PRIMARY KEY,               -- SHA-256, lowercase hex
     bytes        BIGINT  NOT NULL,
     state        TEXT    NOT NULL CHECK (state IN ('live', 'deleting')),
+    incarnation  TEXT    NOT NULL,                  -- new for each row, so a pin names its row
     pinned_until BIGINT  NOT NULL,                  -- GC keeps the blob at least until then
+    claimed_at   BIGINT,                            -- when a collector marked it deleting
     created_at   BIGINT  NOT NULL
 );
 

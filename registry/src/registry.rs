@@ -10,10 +10,10 @@ use bytes::Bytes;
 use serde::Serialize;
 use serde_json::Value;
 
-use crate::blob::{self, BlobId, BlobStore, StoredBlob};
+use crate::blob::{self, BlobId, BlobStore};
 use crate::catalogue::{
-    BaseModel, Catalogue, Evaluation, NewBaseModel, NewScene, NewSceneVersion, SceneVersion,
-    Target, ms, now_ms,
+    BaseModel, BlobPin, Catalogue, Evaluation, NewBaseModel, NewScene, NewSceneVersion,
+    SceneVersion, Target, ms, now_ms,
 };
 use crate::error::{Error, Result};
 
@@ -117,16 +117,17 @@ impl Registry {
         &self.blobs
     }
 
-    /// Pins a blob in the catalogue, then stores it. The pin keeps the garbage collector away
-    /// until the blob is referenced or the pin lease runs out.
-    pub async fn store_blob(&self, data: Bytes) -> Result<StoredBlob> {
+    /// Pins a blob in the catalogue, then stores it; the pin is what a registration takes.
+    /// It keeps the garbage collector away until the blob is referenced or the pin lease runs
+    /// out.
+    pub async fn store_blob(&self, data: Bytes) -> Result<BlobPin> {
         let id = blob::hash(data.clone()).await;
         let until = now_ms().saturating_add(ms(self.pin_lease));
-        self.catalogue.pin_blob(&id, data.len() as u64, until).await?;
+        let pin = self.catalogue.pin_blob(&id, data.len() as u64, until).await?;
         self.step(RegisterStep::BlobPinned)?;
-        let stored = self.blobs.put_hashed(id, data).await?;
+        self.blobs.put_hashed(id, data).await?;
         self.step(RegisterStep::BlobStored)?;
-        Ok(stored)
+        Ok(pin)
     }
 
     /// Stores a base model's shared blob and registers it.
@@ -140,10 +141,9 @@ impl Registry {
     ) -> Result<BaseModel> {
         let mut retries = 0;
         loop {
-            let stored = self.store_blob(blob.clone()).await?;
             let new = NewBaseModel {
                 name: name.to_owned(),
-                blob_id: stored.id,
+                blob: self.store_blob(blob.clone()).await?,
                 config: config.clone(),
                 scores: scores.clone(),
                 shared_params,
@@ -188,9 +188,8 @@ impl Registry {
         let hook = |step| self.step(step);
         let mut retries = 0;
         loop {
-            let stored = self.store_blob(blob.clone()).await?;
-            let new =
-                NewSceneVersion { blob_id: stored.id, params, evaluation: evaluation.clone() };
+            let pin = self.store_blob(blob.clone()).await?;
+            let new = NewSceneVersion { blob: pin, params, evaluation: evaluation.clone() };
             match self.catalogue.register(target, &new, &hook).await {
                 Err(Error::BlobCollected(_)) if retries < COLLECTED_RETRIES => retries += 1,
                 other => return other,
@@ -219,9 +218,9 @@ impl Registry {
     /// Deletes blobs that nothing references.
     ///
     /// The protocol, safe against registrations running at the same time in any process:
-    /// 1. A registration pins the blob (a `blobs` row with `pinned_until` = now + pin lease),
-    ///    puts it, and then, in the transaction that adds the reference, locks the blob's row
-    ///    and checks that it is still `live`.
+    /// 1. A registration pins the blob (a `blobs` row with `pinned_until` = now + pin lease
+    ///    and a fresh `incarnation`), puts it, and then, in the transaction that adds the
+    ///    reference, locks the blob's row and checks that it is still the `live` row it pinned.
     /// 2. The collector takes as candidates the unreferenced rows whose pin has expired, and
     ///    the store's objects older than `grace` (this also catches objects written by
     ///    something other than a registry). For each it locks the row (creating it for an
@@ -234,7 +233,10 @@ impl Registry {
     ///    `deleting` row are refused the same way. The registry then stores the blob again
     ///    and retries. So a referenced blob is never deleted; the pin lease only keeps the
     ///    collector from wasting a registration's upload.
-    /// 4. A collector that dies between steps leaves `deleting` rows; the next run finishes them.
+    /// 4. A collector that dies between steps leaves `deleting` rows; a later run finishes
+    ///    them once they are ten minutes old (a live collector deletes one object far faster;
+    ///    two collectors deleting the same object at once could otherwise undo a put made
+    ///    after the first one finished).
     pub async fn collect_garbage(&self, grace: Duration) -> Result<GcReport> {
         let now = now_ms();
         let old_enough = now.saturating_sub(ms(grace));

@@ -28,6 +28,7 @@ use sqlx::any::{AnyPoolOptions, AnyRow};
 use sqlx::migrate::{Migration, MigrationType, Migrator};
 use sqlx::{Any, AnyPool, SqlSafeStr, Transaction};
 
+pub use blobs::BlobPin;
 pub use jobs::{Job, JobState, NewJob, StaleJobs};
 pub use models::{BaseModel, NewBaseModel};
 pub(crate) use scenes::Target;

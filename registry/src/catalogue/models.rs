@@ -5,18 +5,18 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use sqlx::any::AnyRow;
 
-use super::blobs::{is_referenced, lock_blob_row, lock_live_blob};
+use super::blobs::{BlobPin, is_referenced, lock_blob_row, lock_live_blob};
 use super::storage::{self, LedgerEvent, LedgerRecord};
 use super::{Catalogue, col, json_col, new_id, now_ms};
 use crate::blob::BlobId;
 use crate::error::{Error, Result};
 
-/// What registering a base model needs besides its (already pinned and stored) blob.
+/// A base model to register over its pinned and stored shared blob.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct NewBaseModel {
     /// Unique, human-chosen.
     pub name: String,
-    pub blob_id: BlobId,
+    pub blob: BlobPin,
     /// The architecture config the blob was trained with (opaque to the registry).
     pub config: Value,
     /// The learned per-layer sharing scores s (opaque to the registry).
@@ -66,11 +66,11 @@ impl Catalogue {
     /// the shared blob in the storage ledger, in one transaction.
     pub async fn register_base_model(&self, new: &NewBaseModel) -> Result<BaseModel> {
         let mut tx = self.begin_write().await?;
-        let blob = lock_live_blob(&mut tx, &new.blob_id).await?;
+        let blob = lock_live_blob(&mut tx, &new.blob).await?;
         let model = BaseModel {
             id: new_id(),
             name: new.name.clone(),
-            blob_id: new.blob_id.clone(),
+            blob_id: new.blob.id.clone(),
             config: new.config.clone(),
             scores: new.scores.clone(),
             shared_params: new.shared_params,

@@ -13,7 +13,7 @@ use serde_json::Value;
 use sqlx::any::AnyRow;
 use sqlx::{Any, Transaction};
 
-use super::blobs::{is_referenced, lock_blob_row, lock_live_blob};
+use super::blobs::{BlobPin, is_referenced, lock_blob_row, lock_live_blob};
 use super::storage::{self, LedgerEvent, LedgerRecord};
 use super::{Catalogue, col, enum_col, json_col, new_id, now_ms};
 use crate::blob::BlobId;
@@ -99,7 +99,7 @@ pub struct NewScene {
 /// A version to register: a pinned, stored blob and its evaluation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct NewSceneVersion {
-    pub blob_id: BlobId,
+    pub blob: BlobPin,
     pub params: i64,
     pub evaluation: Evaluation,
 }
@@ -237,14 +237,14 @@ impl Catalogue {
                 (scene_id.to_owned(), col(&row, "name")?, col(&row, "base_model_id")?, version)
             }
         };
-        let blob = lock_live_blob(&mut tx, &new.blob_id).await?;
+        let blob = lock_live_blob(&mut tx, &new.blob).await?;
         sqlx::query(
             "INSERT INTO scene_versions (scene_id, version, blob_id, params, bytes, created_at) \
              VALUES ($1, $2, $3, $4, $5, $6)",
         )
         .bind(&scene_id)
         .bind(version)
-        .bind(new.blob_id.as_str())
+        .bind(new.blob.id.as_str())
         .bind(new.params)
         .bind(blob.bytes)
         .bind(now)
@@ -275,7 +275,7 @@ impl Catalogue {
             scene_id: Some(&scene_id),
             scene_name: Some(&scene_name),
             version: Some(version),
-            blob_id: &new.blob_id,
+            blob_id: &new.blob.id,
             bytes: blob.bytes,
             stored_delta: if blob.referenced { 0 } else { blob.bytes },
             separate_delta: base_bytes + blob.bytes,
@@ -286,7 +286,7 @@ impl Catalogue {
         Ok(SceneVersion {
             scene_id,
             version,
-            blob_id: new.blob_id.clone(),
+            blob_id: new.blob.id.clone(),
             params: new.params,
             bytes: blob.bytes,
             created_at: now,

@@ -5,7 +5,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use ofvl_registry::{
-    BaseModel, Error, LedgerEvent, NewScene, RegisterStep, Registry, SceneStatus, StorageReport,
+    BaseModel, Error, LedgerEvent, NewScene, NewSceneVersion, RegisterStep, Registry, SceneStatus,
+    StorageReport,
 };
 use serde_json::json;
 
@@ -306,7 +307,7 @@ catalogue_test!(collector_finishes_what_a_dead_collector_left, |env: Arc<Env>| a
     let registry = &env.registry;
     let stored = registry.store_blob(blob(1, 100)).await.unwrap();
     // A collector died after claiming the blob: the row says `deleting`, the object is there.
-    sqlx::query("UPDATE blobs SET state = 'deleting' WHERE id = $1")
+    sqlx::query("UPDATE blobs SET state = 'deleting', claimed_at = 0 WHERE id = $1")
         .bind(stored.id.as_str())
         .execute(registry.catalogue().pool())
         .await
@@ -317,5 +318,30 @@ catalogue_test!(collector_finishes_what_a_dead_collector_left, |env: Arc<Env>| a
     assert_eq!(report.deleted, [stored.id.clone()]);
     assert!(!registry.blobs().exists(&stored.id).await.unwrap());
     // Once it is gone, the blob can be stored again.
-    assert!(registry.store_blob(blob(1, 100)).await.unwrap().created);
+    registry.store_blob(blob(1, 100)).await.unwrap();
+    assert!(registry.blobs().exists(&stored.id).await.unwrap());
+});
+
+catalogue_test!(registration_refuses_a_pin_the_collector_undid, |env: Arc<Env>| async move {
+    let base = base_model(&env.registry).await;
+    let slow = env.registry.clone().with_pin_lease(Duration::ZERO);
+    // A slow registration pins and stores its blob, then stalls past its pin lease ...
+    let stale_pin = slow.store_blob(blob(1, 100)).await.unwrap();
+    let report = env.registry.collect_garbage(Duration::ZERO).await.unwrap();
+    assert_eq!(report.deleted, [stale_pin.id.clone()]);
+    // ... and another registration pins the same content anew (but has not put it yet).
+    let fresh_pin = env.catalogue().pin_blob(&stale_pin.id, 100, i64::MAX).await.unwrap();
+    assert_ne!(fresh_pin.incarnation, stale_pin.incarnation);
+    // The slow one must not reference a blob whose object is gone.
+    let version =
+        NewSceneVersion { blob: stale_pin.clone(), params: 1, evaluation: evaluation(0.1) };
+    let result = env.catalogue().register_scene(&new_scene("late", &base), &version).await;
+    assert!(matches!(result, Err(Error::BlobCollected(_))), "{result:?}");
+    assert!(matches!(env.catalogue().scene_by_name("late").await, Err(Error::NotFound { .. })));
+    // Through the registry the same registration stores the blob again and succeeds.
+    let version = slow
+        .register_scene(&new_scene("late", &base), blob(1, 100), 1, &evaluation(0.1))
+        .await
+        .unwrap();
+    assert_eq!(env.registry.scene_blob(&version.scene_id, None).await.unwrap().1, blob(1, 100));
 });
