@@ -291,7 +291,7 @@ catalogue_test!(garbage_collection_keeps_what_is_used, |env: Arc<Env>| async mov
     assert_eq!(report.deleted, expected, "a young stray object is left alone");
     assert_eq!(report.freed_bytes, 200);
     let report = registry.collect_garbage(Duration::ZERO).await.unwrap();
-    assert_eq!(report.deleted, [stray.id.clone()]);
+    assert_eq!(report.deleted, [stray.id]);
 
     let mut left: Vec<_> =
         registry.blobs().list().await.unwrap().into_iter().map(|b| b.id).collect();
@@ -315,7 +315,7 @@ catalogue_test!(collector_finishes_what_a_dead_collector_left, |env: Arc<Env>| a
     let pin = registry.store_blob(blob(1, 100)).await;
     assert!(matches!(pin, Err(Error::BlobCollected(_))), "{pin:?}");
     let report = registry.collect_garbage(Duration::from_secs(3600)).await.unwrap();
-    assert_eq!(report.deleted, [stored.id.clone()]);
+    assert_eq!(report.deleted, std::slice::from_ref(&stored.id));
     assert!(!registry.blobs().exists(&stored.id).await.unwrap());
     // Once it is gone, the blob can be stored again.
     registry.store_blob(blob(1, 100)).await.unwrap();
@@ -328,7 +328,7 @@ catalogue_test!(registration_refuses_a_pin_the_collector_undid, |env: Arc<Env>| 
     // A slow registration pins and stores its blob, then stalls past its pin lease ...
     let stale_pin = slow.store_blob(blob(1, 100)).await.unwrap();
     let report = env.registry.collect_garbage(Duration::ZERO).await.unwrap();
-    assert_eq!(report.deleted, [stale_pin.id.clone()]);
+    assert_eq!(report.deleted, std::slice::from_ref(&stale_pin.id));
     // ... and another registration pins the same content anew (but has not put it yet).
     let fresh_pin = env.catalogue().pin_blob(&stale_pin.id, 100, i64::MAX).await.unwrap();
     assert_ne!(fresh_pin.incarnation, stale_pin.incarnation);
