@@ -15,6 +15,13 @@ pub struct ServeArgs {
     /// Folder of the embedded default: SQLite catalogue and blob folder live here.
     #[arg(long, env = "OFVL_DATA", default_value = "data")]
     data: PathBuf,
+    /// Catalogue database; default: `sqlite://DATA/catalogue.db`. `postgres://...` at scale.
+    #[arg(long, env = "OFVL_DATABASE_URL")]
+    database_url: Option<String>,
+    /// Blob store; default: the folder `DATA/blobs`. `s3://bucket/prefix` at scale (the
+    /// `AWS_*` variables configure it).
+    #[arg(long, env = "OFVL_BLOB_URL")]
+    blob_url: Option<String>,
     /// Bearer token that state-changing requests must carry; unset leaves the service open.
     #[arg(long, env = "OFVL_TOKEN", hide_env_values = true)]
     token: Option<String>,
@@ -34,12 +41,22 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
     }
     std::fs::create_dir_all(&args.data)
         .with_context(|| format!("creating data folder {}", args.data.display()))?;
+    let database_url = args
+        .database_url
+        .clone()
+        .unwrap_or_else(|| format!("sqlite://{}", args.data.join("catalogue.db").display()));
+    let blob_url =
+        args.blob_url.clone().unwrap_or_else(|| args.data.join("blobs").display().to_string());
+    let runtime = tokio::runtime::Runtime::new()?;
+    let registry = runtime
+        .block_on(ofvl_registry::Registry::open(&database_url, &blob_url))
+        .with_context(|| format!("opening catalogue {database_url} and blobs {blob_url}"))?;
     let state = Arc::new(AppState {
         access: AccessPolicy { token: args.token.clone(), guard_reads: args.guard_reads },
         limits: Limits::default(),
         metrics: Metrics::default(),
+        registry,
     });
-    let runtime = tokio::runtime::Runtime::new()?;
     runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(args.addr)
             .await

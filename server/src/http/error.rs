@@ -60,3 +60,15 @@ impl IntoResponse for ApiError {
         (status, Json(body)).into_response()
     }
 }
+
+impl From<ofvl_registry::Error> for ApiError {
+    fn from(err: ofvl_registry::Error) -> Self {
+        use ofvl_registry::Error as E;
+        match err {
+            E::NotFound { .. } => ApiError::NotFound(err.to_string()),
+            E::Conflict(_) => ApiError::Conflict(err.to_string()),
+            E::Invalid(_) => ApiError::BadRequest(err.to_string()),
+            _ => ApiError::Internal(err.to_string()),
+        }
+    }
+}

@@ -4,6 +4,7 @@
 //! Handlers are thin: they parse the request, call into the registry or the model cache,
 //! and shape the JSON. Errors are `ApiError`, which renders one JSON shape.
 
+mod catalogue;
 mod error;
 mod health;
 mod metrics;
@@ -16,7 +17,7 @@ use axum::extract::{MatchedPath, Request, State};
 use axum::http::{Method, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
-use axum::routing::get;
+use axum::routing::{get, post};
 use tower_http::timeout::TimeoutLayer;
 
 pub use error::ApiError;
@@ -49,6 +50,7 @@ pub struct AppState {
     pub access: AccessPolicy,
     pub limits: Limits,
     pub metrics: Metrics,
+    pub registry: ofvl_registry::Registry,
 }
 
 pub fn router(state: Arc<AppState>) -> Router {
@@ -57,6 +59,13 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/healthz", get(health::healthz))
         .route("/readyz", get(health::readyz))
         .route("/metrics", get(health::metrics))
+        .route("/v1/scenes", get(catalogue::list_scenes))
+        .route("/v1/scenes/{id}", get(catalogue::get_scene).delete(catalogue::delete_scene))
+        .route("/v1/scenes/{id}/rollback", post(catalogue::rollback_scene))
+        .route("/v1/storage", get(catalogue::storage))
+        .route("/v1/jobs", get(catalogue::list_jobs))
+        .route("/v1/jobs/{id}", get(catalogue::get_job).delete(catalogue::cancel_job))
+        .route("/v1/jobs/{id}/events", get(catalogue::job_events))
         .layer(middleware::from_fn_with_state(state.clone(), require_token))
         .layer(middleware::from_fn_with_state(state.clone(), record_latency))
         .layer(TimeoutLayer::with_status_code(axum::http::StatusCode::GATEWAY_TIMEOUT, timeout))
