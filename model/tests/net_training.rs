@@ -281,10 +281,10 @@ fn adding_a_scene_changes_no_other_blob() {
         "held-out error {best} not below the first batch's {first_loss:?}"
     );
     assert_eq!(shared_blob(&base).unwrap(), shared_before);
-    for s in 0..2 {
+    for (s, before) in scenes_before.iter().enumerate() {
         assert_eq!(
-            scene_blob(&base, s, DType::F32).unwrap(),
-            scenes_before[s],
+            &scene_blob(&base, s, DType::F32).unwrap(),
+            before,
             "scene {s} blob changed"
         );
     }

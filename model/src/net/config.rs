@@ -206,7 +206,10 @@ impl NetConfig {
         if 2 * self.strides.iter().product::<usize>() != Self::OUTPUT_STRIDE {
             return bad(format!("stem stride 2 times {:?} must give 8", self.strides));
         }
-        if self.input_height % 8 != 0 || self.input_width % 8 != 0 || self.input_height == 0 {
+        if !self.input_height.is_multiple_of(8)
+            || !self.input_width.is_multiple_of(8)
+            || self.input_height == 0
+        {
             return bad(format!(
                 "input {}x{} must be a non-zero multiple of 8 in both dimensions",
                 self.input_width, self.input_height

@@ -135,10 +135,10 @@ impl InferenceNet {
             sigma: [fold(&head.sigma_branch)?, out(&head.sigma_out)?],
             centre,
         };
-        folded.to_dtype(dtype)
+        folded.into_dtype(dtype)
     }
 
-    fn to_dtype(mut self, dtype: DType) -> Result<Self, Error> {
+    fn into_dtype(mut self, dtype: DType) -> Result<Self, Error> {
         if dtype == DType::F32 {
             return Ok(self);
         }

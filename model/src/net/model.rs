@@ -131,7 +131,7 @@ impl MultiSceneNet {
             return Err(no_scene(scene));
         }
         let (_, c, h, w) = x.dims4()?;
-        if c != 3 || h % 8 != 0 || w % 8 != 0 {
+        if c != 3 || !h.is_multiple_of(8) || !w.is_multiple_of(8) {
             return Err(Error::InvalidInput(format!(
                 "input must be [B, 3, H, W] with H and W multiples of 8, got {:?}",
                 x.dims()
