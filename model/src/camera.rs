@@ -5,7 +5,9 @@
 //! camera-to-world, so `world = pose * camera`; pixel (u, v) has its centre at (u + 0.5, v + 0.5)
 //! only where a caller says so: the intrinsics map camera points to continuous pixel coordinates.
 
-use nalgebra::{Isometry3, Matrix3, Matrix4, Point2, Point3, Rotation3, Translation3, UnitQuaternion};
+use nalgebra::{
+    Isometry3, Matrix3, Matrix4, Point2, Point3, Rotation3, Translation3, UnitQuaternion,
+};
 use serde::{Deserialize, Serialize};
 
 use crate::Error;
@@ -27,7 +29,9 @@ impl Intrinsics {
     pub fn validate(&self) -> Result<(), Error> {
         let values = [self.fx, self.fy, self.cx, self.cy];
         if values.iter().any(|v| !v.is_finite()) {
-            return Err(Error::InvalidInput(format!("intrinsics hold a non-finite value: {self:?}")));
+            return Err(Error::InvalidInput(format!(
+                "intrinsics hold a non-finite value: {self:?}"
+            )));
         }
         if self.fx <= 0.0 || self.fy <= 0.0 {
             return Err(Error::InvalidInput(format!("focal length must be positive: {self:?}")));
@@ -46,7 +50,8 @@ impl Intrinsics {
 
     /// Projects a point in camera coordinates to pixels; `None` behind the camera.
     pub fn project(&self, p: &Point3<f64>) -> Option<Point2<f64>> {
-        (p.z > 0.0).then(|| Point2::new(self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy))
+        (p.z > 0.0)
+            .then(|| Point2::new(self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy))
     }
 
     /// The camera point at `depth` (metres along z) behind pixel coordinates (u, v).
@@ -64,7 +69,9 @@ pub fn rigid_from_matrix(m: &Matrix4<f64>) -> Result<Isometry3<f64>, Error> {
     }
     let bottom = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]];
     if (bottom[0].abs() + bottom[1].abs() + bottom[2].abs() + (bottom[3] - 1.0).abs()) > 1e-6 {
-        return Err(Error::InvalidInput(format!("pose bottom row is {bottom:?}, not [0, 0, 0, 1]")));
+        return Err(Error::InvalidInput(format!(
+            "pose bottom row is {bottom:?}, not [0, 0, 0, 1]"
+        )));
     }
     let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into();
     let orthogonality = (r.transpose() * r - Matrix3::identity()).abs().max();

@@ -2,6 +2,8 @@
 //! training, and the pose solver. It knows nothing of HTTP or SQL.
 
 pub mod camera;
+pub mod dataset;
 mod error;
+pub mod synth;
 
 pub use error::Error;
