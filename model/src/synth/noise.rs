@@ -22,12 +22,19 @@ pub fn unit(h: u32) -> f32 {
     (h >> 8) as f32 * (1.0 / 16_777_216.0)
 }
 
+/// `x.floor() as i32` without the libm call that `floor` is on baseline x86-64 (no SSE4.1);
+/// it dominated texture time.
+#[inline]
+pub fn floor_i32(x: f32) -> i32 {
+    let truncated = x as i32;
+    truncated - i32::from((truncated as f32) > x)
+}
+
 /// Smoothly interpolated lattice noise in [0, 1] with one lattice cell per unit.
 #[inline]
 pub fn value_noise(x: f32, y: f32, seed: u32) -> f32 {
-    let (xf, yf) = (x.floor(), y.floor());
-    let (ix, iy) = (xf as i32, yf as i32);
-    let (fx, fy) = (x - xf, y - yf);
+    let (ix, iy) = (floor_i32(x), floor_i32(y));
+    let (fx, fy) = (x - ix as f32, y - iy as f32);
     let sx = fx * fx * (3.0 - 2.0 * fx);
     let sy = fy * fy * (3.0 - 2.0 * fy);
     let a = unit(hash2(ix, iy, seed));

@@ -5,7 +5,7 @@
 
 use rand::Rng;
 
-use super::noise::{fractal_noise, hash2, unit, value_noise};
+use super::noise::{floor_i32, fractal_noise, hash2, unit, value_noise};
 
 pub type Rgb = [f32; 3];
 
@@ -49,34 +49,33 @@ impl Material {
             Pattern::Noise { cell, octaves } => fractal_noise(s / cell, t / cell, octaves, seed),
             Pattern::Stripes { period, direction, duty } => {
                 let phase = (s * direction[0] + t * direction[1]) / period;
-                let band = if phase - phase.floor() < duty { 1.0 } else { 0.0 };
+                let band = if phase - (floor_i32(phase) as f32) < duty { 1.0 } else { 0.0 };
                 0.85 * band + 0.15 * value_noise(s * 12.0, t * 12.0, seed)
             }
             Pattern::Tiles { size, grout } => {
                 let (u, v) = (s / size, t / size);
-                let (fu, fv) = (u - u.floor(), v - v.floor());
+                let (iu, iv) = (floor_i32(u), floor_i32(v));
+                let (fu, fv) = (u - iu as f32, v - iv as f32);
                 let edge = grout / size;
                 if fu < edge || fv < edge {
                     return scale(self.accent, 0.5 * shade);
                 }
-                0.3 * unit(hash2(u.floor() as i32, v.floor() as i32, seed))
-                    + 0.2 * value_noise(s * 20.0, t * 20.0, seed)
+                0.3 * unit(hash2(iu, iv, seed)) + 0.2 * value_noise(s * 20.0, t * 20.0, seed)
             }
             Pattern::Checker { size } => {
-                let parity = ((s / size).floor() as i32 + (t / size).floor() as i32) & 1;
+                let parity = (floor_i32(s / size) + floor_i32(t / size)) & 1;
                 0.9 * parity as f32 + 0.1 * value_noise(s * 8.0, t * 8.0, seed)
             }
             Pattern::Wood { ring } => {
                 let warp = 2.0 * fractal_noise(s * 1.5, t * 6.0, 2, seed);
                 let rings = (t * 3.0 + warp) / ring;
-                let grain = rings - rings.floor();
+                let grain = rings - floor_i32(rings) as f32;
                 0.7 * grain * grain + 0.3 * value_noise(s * 40.0, t * 2.0, seed)
             }
             Pattern::Poster { cell } => {
-                let (u, v) = ((s / cell).floor() as i32, (t / cell).floor() as i32);
+                let (u, v) = (floor_i32(s / cell), floor_i32(t / cell));
                 let coarse = hash2(u, v, seed);
-                let fine =
-                    hash2((s * 3.0 / cell).floor() as i32, (t * 3.0 / cell).floor() as i32, !seed);
+                let fine = hash2(floor_i32(s * 3.0 / cell), floor_i32(t * 3.0 / cell), !seed);
                 let hue =
                     [unit(coarse), unit(coarse.rotate_left(11)), unit(coarse.rotate_left(22))];
                 let detail = 0.6 + 0.4 * unit(fine);
