@@ -66,9 +66,18 @@ pub fn image_size(path: &Path) -> Result<(u32, u32), Error> {
     image::image_dimensions(path).map_err(|e| image_error(path, e))
 }
 
+/// A missing or unreadable file stays an I/O error; anything else, a truncated file included,
+/// is a bad image.
 pub fn image_error(path: &Path, error: image::ImageError) -> Error {
     match error {
-        image::ImageError::IoError(source) => Error::io(path, source),
+        image::ImageError::IoError(source)
+            if matches!(
+                source.kind(),
+                std::io::ErrorKind::NotFound | std::io::ErrorKind::PermissionDenied
+            ) =>
+        {
+            Error::io(path, source)
+        }
         other => Error::bad_file(path, format!("unreadable image: {other}")),
     }
 }
