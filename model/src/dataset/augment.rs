@@ -168,17 +168,18 @@ impl Warp {
 
 /// Depth at a continuous source point: bilinear where the four neighbours are valid and lie
 /// on one surface (within 2 %), else the nearest reading, so edges never blend foreground
-/// with background.
+/// with background. Points up to half a pixel outside the image take the border pixels.
 fn sample_depth(depth: &DepthMap, u: f64, v: f64) -> Option<f32> {
+    let (last_x, last_y) = (depth.width as f64 - 1.0, depth.height as f64 - 1.0);
+    if !(u > -0.5 && v > -0.5 && u < last_x + 0.5 && v < last_y + 0.5) {
+        return None;
+    }
+    let (u, v) = (u.clamp(0.0, last_x), v.clamp(0.0, last_y));
     let (x0, y0) = (u.floor(), v.floor());
     let (fx, fy) = ((u - x0) as f32, (v - y0) as f32);
     let (x0, y0) = (x0 as i64, y0 as i64);
-    let corners = [
-        depth.get(x0, y0),
-        depth.get(x0 + 1, y0),
-        depth.get(x0, y0 + 1),
-        depth.get(x0 + 1, y0 + 1),
-    ];
+    let (x1, y1) = ((x0 + 1).min(last_x as i64), (y0 + 1).min(last_y as i64));
+    let corners = [depth.get(x0, y0), depth.get(x1, y0), depth.get(x0, y1), depth.get(x1, y1)];
     if let [Some(a), Some(b), Some(c), Some(d)] = corners {
         let (low, high) = (a.min(b).min(c).min(d), a.max(b).max(c).max(d));
         if high - low <= 0.02 * low {

@@ -90,7 +90,7 @@ impl Frame {
     }
 }
 
-/// Resamples colour through `warp` (bilinear; outside the source: 0, mid-grey) and applies
+/// Resamples colour through `warp` (bilinear; outside the source: mid-grey) and applies
 /// brightness and contrast.
 fn warp_colour(
     rgb: &RgbImage,
@@ -115,24 +115,28 @@ fn warp_colour(
     let (width, height) = (warp.width, warp.height);
     let plane = width * height;
     let mut data = vec![0f32; 3 * plane];
-    let (source_width, source_height) = (source.width() as i64, source.height() as i64);
+    let (last_x, last_y) = (source.width() as f64 - 1.0, source.height() as f64 - 1.0);
     let raw = source.as_raw();
-    let texel = |x: i64, y: i64, channel: usize| -> f32 {
-        if x < 0 || y < 0 || x >= source_width || y >= source_height {
-            return 127.5;
-        }
-        raw[3 * (y * source_width + x) as usize + channel] as f32
+    let texel = |x: usize, y: usize, channel: usize| {
+        raw[3 * (y * source.width() as usize + x) + channel] as f32
     };
     for y in 0..height {
         for x in 0..width {
             let (u, v) = sampling.source_point(x as f64, y as f64);
-            let (x0, y0) = (u.floor(), v.floor());
-            let (fx, fy) = ((u - x0) as f32, (v - y0) as f32);
-            let (x0, y0) = (x0 as i64, y0 as i64);
+            // Within half a pixel of the border take the border pixels; beyond it, mid-grey.
+            if !(u > -0.5 && v > -0.5 && u < last_x + 0.5 && v < last_y + 0.5) {
+                for channel in 0..3 {
+                    data[channel * plane + y * width + x] = augmentation.brightness;
+                }
+                continue;
+            }
+            let (u, v) = (u.clamp(0.0, last_x), v.clamp(0.0, last_y));
+            let (x0, y0) = (u.floor() as usize, v.floor() as usize);
+            let (x1, y1) = ((x0 + 1).min(last_x as usize), (y0 + 1).min(last_y as usize));
+            let (fx, fy) = ((u - x0 as f64) as f32, (v - y0 as f64) as f32);
             for channel in 0..3 {
-                let top = texel(x0, y0, channel) * (1.0 - fx) + texel(x0 + 1, y0, channel) * fx;
-                let bottom =
-                    texel(x0, y0 + 1, channel) * (1.0 - fx) + texel(x0 + 1, y0 + 1, channel) * fx;
+                let top = texel(x0, y0, channel) * (1.0 - fx) + texel(x1, y0, channel) * fx;
+                let bottom = texel(x0, y1, channel) * (1.0 - fx) + texel(x1, y1, channel) * fx;
                 let value = top * (1.0 - fy) + bottom * fy;
                 let normalised = value / 255.0 * 2.0 - 1.0;
                 data[channel * plane + y * width + x] =

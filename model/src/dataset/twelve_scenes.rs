@@ -99,7 +99,7 @@ impl Info {
         } else {
             1000.0
         };
-        if !(depth_shift > 0.0) {
+        if depth_shift.is_nan() || depth_shift <= 0.0 {
             return Err(Error::bad_file(path, "m_depthShift must be positive"));
         }
         Ok(Info { color_size: (width as u32, height as u32), color_intrinsics, depth_shift })

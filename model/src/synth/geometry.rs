@@ -59,7 +59,7 @@ impl Shell {
     pub fn surface(&self, p: Vec3, face: u8) -> Surface {
         let axis = (face / 2) as usize;
         let mut normal = Vec3::zeros();
-        normal[axis] = if face % 2 == 0 { 1.0 } else { -1.0 };
+        normal[axis] = if face.is_multiple_of(2) { 1.0 } else { -1.0 };
         let (s, t) = match axis {
             0 => (p.y, p.z),
             1 => (p.x, p.z),
@@ -84,12 +84,12 @@ impl OrientedBox {
     }
 
     #[inline]
-    fn to_local(&self, v: Vec3) -> Vec3 {
+    fn local_of(&self, v: Vec3) -> Vec3 {
         Vec3::new(self.cos * v.x + self.sin * v.y, -self.sin * v.x + self.cos * v.y, v.z)
     }
 
     #[inline]
-    fn to_world(&self, v: Vec3) -> Vec3 {
+    fn world_of(&self, v: Vec3) -> Vec3 {
         Vec3::new(self.cos * v.x - self.sin * v.y, self.sin * v.x + self.cos * v.y, v.z)
     }
 
@@ -97,8 +97,8 @@ impl OrientedBox {
     /// `None` if it misses or starts inside.
     #[inline]
     pub fn intersect(&self, ray: &Ray) -> Option<(f32, u8)> {
-        let origin = self.to_local(ray.origin - self.centre);
-        let dir = self.to_local(ray.dir);
+        let origin = self.local_of(ray.origin - self.centre);
+        let dir = self.local_of(ray.dir);
         let (mut enter, mut exit, mut face) = (f32::NEG_INFINITY, f32::INFINITY, 0u8);
         for axis in 0..3 {
             let inverse = 1.0 / dir[axis];
@@ -118,13 +118,13 @@ impl OrientedBox {
         let axis = (face / 2) as usize;
         let mut local_normal = Vec3::zeros();
         local_normal[axis] = if face % 2 == 1 { 1.0 } else { -1.0 };
-        let local = self.to_local(p - self.centre) + self.centre;
+        let local = self.local_of(p - self.centre) + self.centre;
         let (s, t) = match axis {
             0 => (local.y, local.z),
             1 => (local.x, local.z),
             _ => (local.x, local.y),
         };
-        Surface { normal: self.to_world(local_normal), s, t }
+        Surface { normal: self.world_of(local_normal), s, t }
     }
 
     pub fn corners(&self) -> [Vec3; 8] {
@@ -132,13 +132,13 @@ impl OrientedBox {
             let sign = |bit: usize| if i & bit == 0 { -1.0 } else { 1.0 };
             let local =
                 Vec3::new(sign(1) * self.half.x, sign(2) * self.half.y, sign(4) * self.half.z);
-            self.centre + self.to_world(local)
+            self.centre + self.world_of(local)
         })
     }
 
     /// Distance in the floor plane from (x, y) to the box's footprint (0 inside).
     pub fn footprint_distance(&self, x: f32, y: f32) -> f32 {
-        let local = self.to_local(Vec3::new(x - self.centre.x, y - self.centre.y, 0.0));
+        let local = self.local_of(Vec3::new(x - self.centre.x, y - self.centre.y, 0.0));
         let dx = (local.x.abs() - self.half.x).max(0.0);
         let dy = (local.y.abs() - self.half.y).max(0.0);
         dx.hypot(dy)

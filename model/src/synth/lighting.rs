@@ -77,8 +77,8 @@ impl Lighting {
             let cosine = normal.dot(&to_light) / distance_squared.sqrt();
             if cosine > 0.0 {
                 let weight = cosine / (1.0 + distance_squared / (FALLOFF * FALLOFF));
-                for channel in 0..3 {
-                    irradiance[channel] += weight * light.colour[channel];
+                for (total, colour) in irradiance.iter_mut().zip(light.colour) {
+                    *total += weight * colour;
                 }
             }
         }
