@@ -108,6 +108,9 @@ impl Frame {
 /// Intrinsics after resizing an image from `from` to `to` pixels, with pixel centres aligned
 /// (how image resampling maps them): pixel index i is the continuous coordinate i.
 pub fn resized_intrinsics(intrinsics: &Intrinsics, from: (u32, u32), to: (u32, u32)) -> Intrinsics {
+    if from == to {
+        return *intrinsics;
+    }
     let sx = to.0 as f64 / from.0 as f64;
     let sy = to.1 as f64 / from.1 as f64;
     Intrinsics {

@@ -1,11 +1,24 @@
-//! RGB-D datasets with camera poses: the 7-Scenes layout (also what `ofvl synth` writes),
-//! 12-Scenes, and the DSAC* / ACE layout, read into one [`Frame`] type with per-frame
-//! intrinsics; ground-truth scene coordinates ([`coords`]), consistent augmentation
-//! ([`augment`]) and network-ready buffers ([`sample`]).
+//! RGB-D datasets with camera poses, read into one [`Frame`] type with per-frame intrinsics;
+//! ground-truth scene coordinates ([`coords`]), consistent augmentation ([`augment`]) and
+//! network-ready buffers ([`sample`]). [`Dataset::open`] recognises the layout:
 //!
-//! Conventions: poses are camera-to-world in metres, camera x right, y down, z forward; pixel
-//! index i is the continuous image coordinate i (DSAC*'s), so the principal point of a
-//! 640x480 7-Scenes image is (320, 240) and grid cell x stands for pixel 8x + 4.
+//! - **7-Scenes** (also what `ofvl synth` writes): `TrainSplit.txt` / `TestSplit.txt` of
+//!   `sequenceN` lines, `seq-0N/frame-NNNNNN.{color.png,depth.png,pose.txt}`. Intrinsics from
+//!   `calibration.json` at the scene root where present (our synthetic scenes), else the
+//!   published camera, f = 525 and (320, 240) at 640x480, scaled to the image size. The real
+//!   dataset's depth comes from the Kinect's depth camera (f = 585) and is *not* registered to
+//!   colour, so ground truth from it is approximate (as in the authors' code); DSAC*'s
+//!   rendered, registered depth in the DSAC* layout avoids that.
+//! - **12-Scenes**: `info.txt` parsed by key, `split.txt` (its first `[frames=N]` are the test
+//!   frames), `data/frame-NNNNNN.{color.jpg,depth.png,pose.txt}`; colour resized to 640x480
+//!   with the intrinsics scaled; frames whose pose holds INF are skipped.
+//! - **DSAC* / ACE**: `{train|training,test}/{rgb,poses,calibration,depth}/`, matched by sorted
+//!   file name; a calibration file is one focal length (principal point at the image centre)
+//!   or a 3x3 K; depth is optional (no depth, no ground truth).
+//!
+//! Conventions: poses are camera-to-world in metres, camera x right, y down, z forward; depth
+//! PNGs are 16-bit millimetres with 0 and 65535 invalid; pixel index i is the continuous image
+//! coordinate i (DSAC*'s), so grid cell x stands for pixel 8x + 4.
 
 pub mod augment;
 pub mod coords;

@@ -14,7 +14,8 @@ pub struct DepthSensor {
     /// Standard deviation of the depth noise at 1 m, in metres; it grows with depth squared,
     /// as for structured-light sensors.
     pub noise_at_one_metre: f32,
-    /// Strength of holes in [0, 1]: 0 none, 1 about a third of the image.
+    /// Strength of holes in [0, 1]: 0 none; 1 loses about a fifth of the pixels, in blobs and
+    /// along depth edges (0.3: about 2 %).
     pub holes: f32,
 }
 

@@ -141,7 +141,7 @@ pub enum Role {
 
 fn random_colour(rng: &mut impl Rng) -> Rgb {
     let grey: f32 = rng.random_range(0.25..0.9);
-    let saturation: f32 = rng.random_range(0.0..0.5);
+    let saturation: f32 = rng.random_range(0.0..0.8);
     [0; 3].map(|_| (grey * (1.0 - saturation + 2.0 * saturation * rng.random::<f32>())).min(1.0))
 }
 
