@@ -19,6 +19,14 @@ const EPSILON: f32 = 1e-4;
 pub struct Ray {
     pub origin: Vec3,
     pub dir: Vec3,
+    /// Componentwise `1 / dir`, computed once per ray for the axis-aligned boxes.
+    pub inverse_dir: Vec3,
+}
+
+impl Ray {
+    pub fn new(origin: Vec3, dir: Vec3) -> Ray {
+        Ray { origin, dir, inverse_dir: Vec3::new(1.0 / dir.x, 1.0 / dir.y, 1.0 / dir.z) }
+    }
 }
 
 /// What shading needs at a hit point.
@@ -48,7 +56,7 @@ impl Shell {
             }
             let (wall, face) =
                 if d > 0.0 { (self.size[axis], 2 * axis + 1) } else { (0.0, 2 * axis) };
-            let t = (wall - ray.origin[axis]) / d;
+            let t = (wall - ray.origin[axis]) * ray.inverse_dir[axis];
             if t < best.0 {
                 best = (t, face as u8);
             }
@@ -76,11 +84,13 @@ pub struct OrientedBox {
     pub half: Vec3,
     cos: f32,
     sin: f32,
+    /// Most furniture stands square to the walls; such boxes skip the ray's rotation.
+    axis_aligned: bool,
 }
 
 impl OrientedBox {
     pub fn new(centre: Vec3, half: Vec3, yaw: f32) -> Self {
-        OrientedBox { centre, half, cos: yaw.cos(), sin: yaw.sin() }
+        OrientedBox { centre, half, cos: yaw.cos(), sin: yaw.sin(), axis_aligned: yaw == 0.0 }
     }
 
     #[inline]
@@ -97,11 +107,19 @@ impl OrientedBox {
     /// `None` if it misses or starts inside.
     #[inline]
     pub fn intersect(&self, ray: &Ray) -> Option<(f32, u8)> {
-        let origin = self.local_of(ray.origin - self.centre);
-        let dir = self.local_of(ray.dir);
+        let (origin, dir, inverse_dir) = if self.axis_aligned {
+            (ray.origin - self.centre, ray.dir, ray.inverse_dir)
+        } else {
+            let dir = self.local_of(ray.dir);
+            (
+                self.local_of(ray.origin - self.centre),
+                dir,
+                Vec3::new(1.0 / dir.x, 1.0 / dir.y, 1.0 / dir.z),
+            )
+        };
         let (mut enter, mut exit, mut face) = (f32::NEG_INFINITY, f32::INFINITY, 0u8);
         for axis in 0..3 {
-            let inverse = 1.0 / dir[axis];
+            let inverse = inverse_dir[axis];
             let t1 = (-self.half[axis] - origin[axis]) * inverse;
             let t2 = (self.half[axis] - origin[axis]) * inverse;
             let (near, far) = if t1 < t2 { (t1, t2) } else { (t2, t1) };

@@ -79,7 +79,7 @@ pub fn render(
             let row_dir: Vec3 = rotation.column(1) * ((row_y - cy) / fy) + rotation.column(2);
             for x in 0..width {
                 let column_x = x as f32;
-                let ray = Ray { origin, dir: row_dir + right * ((column_x - cx) / fx) };
+                let ray = Ray::new(origin, row_dir + right * ((column_x - cx) / fx));
                 let (mut nearest, face) = room.shell.exit(&ray);
                 let mut hit = Hit::Shell(face);
                 for candidate in &row {
