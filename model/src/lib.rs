@@ -2,7 +2,9 @@
 //! training, and the pose solver. It knows nothing of HTTP or SQL.
 
 pub mod camera;
+pub mod dataset;
 mod error;
 pub mod net;
+pub mod synth;
 
 pub use error::Error;

@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 
 mod serve;
+mod synth;
 
 /// Visual localization across many scenes with one shared network (OFVL-MS).
 #[derive(Parser)]
@@ -16,12 +17,15 @@ pub struct Cli {
 enum Command {
     /// Run the HTTP localization service.
     Serve(serve::ServeArgs),
+    /// Render synthetic indoor RGB-D scenes in the 7-Scenes layout.
+    Synth(synth::SynthArgs),
 }
 
 impl Cli {
     pub fn run(self) -> anyhow::Result<()> {
         match self.command {
             Command::Serve(args) => serve::run(&args),
+            Command::Synth(args) => synth::run(&args),
         }
     }
 }
