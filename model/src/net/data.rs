@@ -1,10 +1,14 @@
 //! The training data interface: what the network needs from a dataset, nothing more.
 //!
 //! A [`SampleSource`] yields training samples of one scene. Augmentation belongs to the data
-//! side (it must transform image and coordinate grid together); [`Augmented`] is the hook.
+//! side (it must transform image and coordinate grid together): [`FrameSource`] draws
+//! augmented samples from a dataset's frames.
 
-use candle_core::Tensor;
+use candle_core::{Device, Tensor};
+use rand::Rng;
 use rand_chacha::ChaCha8Rng;
+
+use crate::dataset::{Augmentation, AugmentationRanges, Frame, TrainingSample};
 
 use crate::Error;
 
@@ -58,18 +62,76 @@ impl Batch {
     }
 }
 
-/// Wraps a source with an augmentation applied to every sample.
-pub struct Augmented<S> {
-    pub inner: S,
-    #[allow(clippy::type_complexity)]
-    pub augment: Box<dyn Fn(Sample, &mut ChaCha8Rng) -> Result<Sample, Error> + Send>,
+/// Training samples drawn uniformly from a dataset's frames, resampled to the network's input
+/// size with a fresh random augmentation each time (image, intrinsics and ground truth move
+/// together; see [`crate::dataset::augment`]). Frames are decoded on every draw: a few
+/// milliseconds, small beside a training step, and memory stays flat for large scenes.
+pub struct FrameSource {
+    frames: Vec<Frame>,
+    size: (usize, usize),
+    augmentation: Option<AugmentationRanges>,
+    device: Device,
 }
 
-impl<S: SampleSource> SampleSource for Augmented<S> {
-    fn sample(&mut self, rng: &mut ChaCha8Rng) -> Result<Sample, Error> {
-        let s = self.inner.sample(rng)?;
-        (self.augment)(s, rng)
+impl FrameSource {
+    /// `size` is (width, height) of the network input; `augmentation: None` draws frames as
+    /// they are (held-out evaluation).
+    pub fn new(
+        frames: Vec<Frame>,
+        size: (usize, usize),
+        augmentation: Option<AugmentationRanges>,
+        device: &Device,
+    ) -> Result<Self, Error> {
+        if frames.is_empty() {
+            return Err(Error::InvalidInput("a training source needs at least one frame".into()));
+        }
+        Ok(FrameSource { frames, size, augmentation, device: device.clone() })
     }
+
+    pub fn frames(&self) -> &[Frame] {
+        &self.frames
+    }
+
+    /// The sample of frame `index` without augmentation.
+    pub fn sample_at(&self, index: usize) -> Result<Sample, Error> {
+        self.draw(index, &Augmentation::NONE)
+    }
+
+    fn draw(&self, index: usize, augmentation: &Augmentation) -> Result<Sample, Error> {
+        let (width, height) = self.size;
+        let sample = self.frames[index].training_sample(width, height, augmentation)?;
+        to_sample(&sample, &self.device)
+    }
+}
+
+impl SampleSource for FrameSource {
+    fn sample(&mut self, rng: &mut ChaCha8Rng) -> Result<Sample, Error> {
+        let index = rng.random_range(0..self.frames.len());
+        let augmentation = match &self.augmentation {
+            Some(ranges) => Augmentation::random(rng, ranges, self.size.0, self.size.1),
+            None => Augmentation::NONE,
+        };
+        self.draw(index, &augmentation)
+    }
+}
+
+/// Converts a framework-free training sample into tensors.
+pub fn to_sample(sample: &TrainingSample, device: &Device) -> Result<Sample, Error> {
+    let image = &sample.image;
+    let grid = &sample.coords;
+    let cells = grid.width * grid.height;
+    let mut coords = vec![0f32; 3 * cells];
+    for (i, c) in grid.coords.iter().enumerate() {
+        for axis in 0..3 {
+            coords[axis * cells + i] = c[axis];
+        }
+    }
+    let mask: Vec<f32> = grid.valid.iter().map(|&v| if v { 1.0 } else { 0.0 }).collect();
+    Ok(Sample {
+        image: Tensor::from_slice(&image.data, (3, image.height, image.width), device)?,
+        coords: Tensor::from_vec(coords, (3, grid.height, grid.width), device)?,
+        mask: Tensor::from_vec(mask, (1, grid.height, grid.width), device)?,
+    })
 }
 
 /// Mean of the valid coordinates over `n` samples: a scene's centre.

@@ -1,0 +1,113 @@
+//! A trained model on disk: one folder with the shared blob, one blob per scene, a manifest
+//! and, while training runs, a checkpoint. The command line writes and reads it; the service
+//! imports it into its registry.
+//!
+//! ```text
+//! DIR/model.json             manifest: scenes, their datasets, how the model was made
+//! DIR/shared.safetensors     the shared blob (architecture, scores, shared weights)
+//! DIR/scenes/NAME.safetensors one scene blob per scene
+//! DIR/checkpoint.safetensors  joint training state, for resuming
+//! ```
+
+use std::path::{Path, PathBuf};
+
+use candle_core::Device;
+use serde::{Deserialize, Serialize};
+
+use crate::Error;
+use crate::net::{MultiSceneNet, export};
+
+pub const MANIFEST_FILE: &str = "model.json";
+
+/// What the manifest records about one scene.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SceneEntry {
+    pub name: String,
+    /// The dataset folder it was trained on, as given on the command line.
+    pub dataset: PathBuf,
+}
+
+/// `model.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct Manifest {
+    pub scenes: Vec<SceneEntry>,
+    /// The command line that produced the model, for reproducibility.
+    pub command: Vec<String>,
+    /// Joint training steps done.
+    pub steps: usize,
+}
+
+/// A model folder.
+#[derive(Debug, Clone)]
+pub struct ModelDir {
+    pub root: PathBuf,
+}
+
+impl ModelDir {
+    pub fn new(root: impl Into<PathBuf>) -> Self {
+        ModelDir { root: root.into() }
+    }
+
+    pub fn shared_path(&self) -> PathBuf {
+        self.root.join("shared.safetensors")
+    }
+
+    pub fn scene_path(&self, name: &str) -> PathBuf {
+        self.root.join("scenes").join(format!("{name}.safetensors"))
+    }
+
+    pub fn checkpoint_path(&self) -> PathBuf {
+        self.root.join("checkpoint.safetensors")
+    }
+
+    pub fn manifest_path(&self) -> PathBuf {
+        self.root.join(MANIFEST_FILE)
+    }
+
+    pub fn read_manifest(&self) -> Result<Manifest, Error> {
+        let path = self.manifest_path();
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+        serde_json::from_str(&text).map_err(|e| Error::bad_file(&path, e.to_string()))
+    }
+
+    pub fn write_manifest(&self, manifest: &Manifest) -> Result<(), Error> {
+        let text = serde_json::to_string_pretty(manifest).expect("manifest serializes");
+        export::write_atomic(&self.manifest_path(), text.as_bytes())
+    }
+
+    /// Loads the shared blob and the blobs of every scene in the manifest.
+    pub fn load(&self, device: &Device) -> Result<(MultiSceneNet, Manifest), Error> {
+        let manifest = self.read_manifest()?;
+        let scenes: Vec<(&str, PathBuf)> =
+            manifest.scenes.iter().map(|s| (s.name.as_str(), self.scene_path(&s.name))).collect();
+        let net = export::load_files(&self.shared_path(), &scenes, device)?;
+        Ok((net, manifest))
+    }
+
+    /// Writes the shared blob and every scene's blob of `net`, then the manifest last, so a
+    /// reader never sees a manifest naming blobs that are not there yet.
+    pub fn save(&self, net: &MultiSceneNet, manifest: &Manifest) -> Result<(), Error> {
+        export::write_atomic(&self.shared_path(), &export::shared_blob(net)?)?;
+        for (index, name) in net.scenes().iter().enumerate() {
+            let blob = export::scene_blob(net, index, candle_core::DType::F32)?;
+            export::write_atomic(&self.scene_path(name), &blob)?;
+        }
+        self.write_manifest(manifest)
+    }
+
+    /// Writes one scene's blob and records it in the manifest; other files stay untouched.
+    pub fn save_scene(
+        &self,
+        net: &MultiSceneNet,
+        scene: usize,
+        dataset: &Path,
+    ) -> Result<(), Error> {
+        let name = &net.scenes()[scene];
+        let blob = export::scene_blob(net, scene, candle_core::DType::F32)?;
+        export::write_atomic(&self.scene_path(name), &blob)?;
+        let mut manifest = self.read_manifest()?;
+        manifest.scenes.retain(|s| &s.name != name);
+        manifest.scenes.push(SceneEntry { name: name.clone(), dataset: dataset.to_path_buf() });
+        self.write_manifest(&manifest)
+    }
+}

@@ -1,0 +1,170 @@
+//! `ofvl train-base`: joint multi-scene training of a base model, resumable.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use candle_core::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use ofvl_model::dataset::{AugmentationRanges, Dataset, Split};
+use ofvl_model::model_dir::{Manifest, ModelDir, SceneEntry};
+use ofvl_model::net::data::{FrameSource, mean_coordinate};
+use ofvl_model::net::{JointTrainer, MultiSceneNet, NetConfig, SampleSource, Sharing, TrainConfig};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+/// Train one network jointly on several scenes (OFVL-MS): shared weights, per-scene
+/// task-specific weights, BN, SE and head, gradient normalization and the sharing penalty.
+/// Writes `OUT/shared.safetensors`, `OUT/scenes/*.safetensors`, `OUT/model.json`; a run that
+/// finds `OUT/checkpoint.safetensors` continues from it.
+#[derive(clap::Args)]
+pub struct TrainBaseArgs {
+    /// Scene folders (any layout the loaders read), or folders holding scene folders.
+    #[arg(long, num_args = 1.., required = true)]
+    scenes: Vec<PathBuf>,
+    /// Architecture preset: default (CPU), resnet18, resnet34, tiny.
+    #[arg(long, default_value = "default")]
+    preset: String,
+    /// Output model folder.
+    #[arg(long)]
+    out: PathBuf,
+    /// Total joint training steps (each takes a batch from every scene).
+    #[arg(long, default_value_t = 10_000)]
+    steps: usize,
+    /// Frames per scene per step.
+    #[arg(long, default_value_t = 4)]
+    batch: usize,
+    #[arg(long, default_value_t = 1.4e-3)]
+    lr: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Save a checkpoint and the blobs every this many steps.
+    #[arg(long, default_value_t = 200)]
+    checkpoint_every: usize,
+    /// Layer sharing: exp1 (all shared), exp2 (scores on conv and BN), exp3 (scores on conv,
+    /// per-scene BN; the paper's choice).
+    #[arg(long, default_value = "exp3")]
+    sharing: String,
+    /// Turn off the task-specific SE attention (TSAM).
+    #[arg(long)]
+    no_tsam: bool,
+    /// Turn off gradient normalization (shared gradients are averaged).
+    #[arg(long)]
+    no_gradnorm: bool,
+    /// Turn off the penalty loss on the scores.
+    #[arg(long)]
+    no_penalty: bool,
+    /// Turn off geometric and photometric augmentation.
+    #[arg(long)]
+    no_augment: bool,
+    /// Start afresh even if OUT holds a checkpoint.
+    #[arg(long)]
+    restart: bool,
+}
+
+pub fn run(args: &TrainBaseArgs) -> anyhow::Result<()> {
+    let device = Device::Cpu;
+    let dir = ModelDir::new(&args.out);
+    let scenes = super::scene_folders(&args.scenes)?;
+    let names: Vec<String> = scenes.iter().map(|(name, _)| name.clone()).collect();
+
+    let mut trainer = if dir.checkpoint_path().exists() && !args.restart {
+        let trainer = JointTrainer::load_checkpoint(&dir.checkpoint_path(), &device)
+            .with_context(|| format!("resuming from {}", dir.checkpoint_path().display()))?;
+        if trainer.net.scenes() != names.as_slice() {
+            bail!(
+                "{} was trained on scenes {:?}, not {:?}; pass --restart to start afresh",
+                dir.checkpoint_path().display(),
+                trainer.net.scenes(),
+                names
+            );
+        }
+        eprintln!("resuming at step {}", trainer.steps_done());
+        trainer
+    } else {
+        let config = net_config(args)?;
+        let name_refs: Vec<&str> = names.iter().map(String::as_str).collect();
+        let net = MultiSceneNet::new(config, &name_refs, args.seed, &device)?;
+        JointTrainer::new(net, train_config(args))
+    };
+    trainer.config.steps = args.steps;
+
+    let size = (trainer.net.config().input_width, trainer.net.config().input_height);
+    let augmentation = (!args.no_augment).then(AugmentationRanges::default);
+    let mut sources = scenes
+        .iter()
+        .map(|(_, path)| {
+            let dataset = Dataset::open(path, Split::Train)?;
+            FrameSource::new(dataset.frames, size, augmentation, &device)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if trainer.steps_done() == 0 {
+        let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
+        for (index, source) in sources.iter_mut().enumerate() {
+            let centre = mean_coordinate(source, 16, &mut rng)?;
+            trainer.net.set_centre(index, centre)?;
+        }
+    }
+
+    let manifest = |steps| Manifest {
+        scenes: scenes
+            .iter()
+            .map(|(name, path)| SceneEntry { name: name.clone(), dataset: path.clone() })
+            .collect(),
+        command: std::env::args().collect(),
+        steps,
+    };
+    let bar = ProgressBar::new(args.steps as u64).with_position(trainer.steps_done() as u64);
+    bar.set_style(ProgressStyle::with_template(
+        "{elapsed_precise} [{bar:30}] {pos}/{len} eta {eta} {msg}",
+    )?);
+    let mut refs: Vec<&mut dyn SampleSource> =
+        sources.iter_mut().map(|s| s as &mut dyn SampleSource).collect();
+    let checkpoint_every = args.checkpoint_every.max(1);
+    let mut errors = Vec::new();
+    while trainer.steps_done() < args.steps {
+        let stats = trainer.step(&mut refs)?;
+        let step = trainer.steps_done();
+        bar.set_position(step as u64);
+        let shown: Vec<String> = stats.mean_error.iter().map(|e| format!("{e:.2}")).collect();
+        bar.set_message(format!("cell error (m) [{}] lr {:.1e}", shown.join(" "), stats.lr));
+        errors = stats.mean_error;
+        if step % checkpoint_every == 0 || step == args.steps {
+            trainer.save_checkpoint(&dir.checkpoint_path())?;
+            dir.save(&trainer.net, &manifest(step))?;
+        }
+    }
+    bar.finish_and_clear();
+    println!(
+        "trained {} scenes for {} steps into {}: mean cell error {:?} m, {:.0}% of layers shared",
+        names.len(),
+        trainer.steps_done(),
+        args.out.display(),
+        errors,
+        100.0 * trainer.net.shared_fraction()?
+    );
+    Ok(())
+}
+
+fn net_config(args: &TrainBaseArgs) -> anyhow::Result<NetConfig> {
+    let mut config = NetConfig::preset(&args.preset)?;
+    config.sharing = match args.sharing.as_str() {
+        "exp1" => Sharing::AllShared,
+        "exp2" => Sharing::ScoredConvAndBn,
+        "exp3" => Sharing::ScoredConvSceneBn,
+        other => bail!("unknown --sharing {other:?} (expected exp1, exp2 or exp3)"),
+    };
+    config.tsam = !args.no_tsam;
+    Ok(config)
+}
+
+fn train_config(args: &TrainBaseArgs) -> TrainConfig {
+    TrainConfig {
+        steps: args.steps,
+        batch_size: args.batch,
+        lr: args.lr,
+        gradnorm: !args.no_gradnorm,
+        penalty: !args.no_penalty,
+        seed: args.seed,
+        ..TrainConfig::default()
+    }
+}
