@@ -3,5 +3,6 @@
 
 pub mod camera;
 mod error;
+pub mod pose;
 
 pub use error::Error;

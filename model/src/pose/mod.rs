@@ -1,0 +1,128 @@
+//! Camera pose from dense 2D-3D correspondences: Lambda Twist P3P inside a parallel,
+//! deterministic, uncertainty-ordered MSAC RANSAC with local optimisation, then a robust
+//! Levenberg-Marquardt refinement and an acceptance test that prefers "not localized" to a
+//! confident wrong pose.
+//!
+//! Conventions are those of [`crate::camera`]: x right, y down, z forward; the returned pose
+//! is camera-to-world. Internally the solver works with world-to-camera motions.
+
+pub mod correspondences;
+mod estimate;
+mod input;
+pub mod metrics;
+mod options;
+pub mod p3p;
+mod ransac;
+mod refine;
+
+use std::time::Instant;
+
+use nalgebra::{Matrix3, Vector3};
+
+pub use estimate::{CameraPose, ErrorStats, NotLocalizedReason, PoseEstimate, PoseStd, Timing, Verdict};
+pub use input::Correspondences;
+pub use options::{RansacOptions, RobustLoss};
+
+use crate::Error;
+use crate::camera::Intrinsics;
+
+/// A world-to-camera rigid motion: `camera = rotation * world + translation`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WorldToCamera {
+    pub rotation: Matrix3<f64>,
+    pub translation: Vector3<f64>,
+}
+
+impl Default for WorldToCamera {
+    fn default() -> Self {
+        WorldToCamera { rotation: Matrix3::identity(), translation: Vector3::zeros() }
+    }
+}
+
+/// Estimates the camera-to-world pose of one frame.
+///
+/// Errors are reserved for unusable input (too few, non-finite or degenerate correspondences,
+/// bad intrinsics or options); a frame that is valid but cannot be localized returns
+/// `Ok` with a [`Verdict::NotLocalized`].
+pub fn solve_pose(
+    input: &Correspondences<'_>,
+    intrinsics: &Intrinsics,
+    options: &RansacOptions,
+) -> Result<PoseEstimate, Error> {
+    let start = Instant::now();
+    options.validate()?;
+    let data = input::Prepared::new(input, intrinsics, options.use_uncertainties)?;
+    let points = &data.points;
+    let n = points.len();
+    let search = ransac::ransac(&data, options);
+    let ransac_ms = elapsed_ms(start);
+
+    let mut estimate = PoseEstimate {
+        verdict: Verdict::NotLocalized { reason: NotLocalizedReason::NoHypothesis },
+        pose: None,
+        correspondences: n,
+        inliers: 0,
+        inlier_ratio: 0.0,
+        reprojection_error_px: None,
+        pose_std: None,
+        iterations: search.iterations,
+        refinement_iterations: 0,
+        time_ms: Timing { ransac: ransac_ms, refinement: 0.0, total: ransac_ms },
+    };
+    let Some(best) = search.best else {
+        return Ok(estimate);
+    };
+
+    let refined = refine::refine(points, best.pose, options);
+    let inliers = points.subset(refined.inliers.iter().copied());
+    let mut errors: Vec<f64> =
+        refined.inliers.iter().map(|&i| points.squared_error(i, &refined.pose).sqrt()).collect();
+    estimate.inliers = errors.len();
+    estimate.inlier_ratio = errors.len() as f64 / n as f64;
+    estimate.reprojection_error_px = error_stats(&mut errors);
+    estimate.refinement_iterations = refined.iterations;
+    let std = refine::pose_std(&inliers, &refined.pose);
+    estimate.pose_std =
+        std.map(|(rotation, position)| PoseStd { rotation_deg: rotation.to_degrees(), position_m: position });
+    estimate.verdict = verdict(&estimate, options);
+    if estimate.is_localized() {
+        estimate.pose = Some(CameraPose::from_world_to_camera(&refined.pose));
+    }
+    let total = elapsed_ms(start);
+    estimate.time_ms = Timing { ransac: ransac_ms, refinement: total - ransac_ms, total };
+    Ok(estimate)
+}
+
+fn verdict(estimate: &PoseEstimate, options: &RansacOptions) -> Verdict {
+    let reason = if estimate.inliers < options.min_inliers {
+        NotLocalizedReason::TooFewInliers { inliers: estimate.inliers, required: options.min_inliers }
+    } else if estimate.inlier_ratio < options.min_inlier_ratio {
+        NotLocalizedReason::LowInlierRatio {
+            ratio: estimate.inlier_ratio,
+            required: options.min_inlier_ratio,
+        }
+    } else {
+        match estimate.pose_std {
+            Some(std)
+                if std.rotation_deg <= options.max_rotation_std_deg
+                    && std.position_m <= options.max_position_std_m =>
+            {
+                return Verdict::Localized;
+            }
+            pose_std => NotLocalizedReason::IllConditioned { pose_std },
+        }
+    };
+    Verdict::NotLocalized { reason }
+}
+
+fn error_stats(errors: &mut [f64]) -> Option<ErrorStats> {
+    if errors.is_empty() {
+        return None;
+    }
+    let mean = errors.iter().sum::<f64>() / errors.len() as f64;
+    Some(ErrorStats { median: metrics::median(errors), mean })
+}
+
+fn elapsed_ms(since: Instant) -> f64 {
+    since.elapsed().as_secs_f64() * 1e3
+}

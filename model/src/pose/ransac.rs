@@ -1,0 +1,232 @@
+//! Hypothesise-and-verify: P3P on random samples of four, scored by MSAC.
+//!
+//! Hypotheses are drawn in batches that run in parallel. Hypothesis `i` uses its own random
+//! stream (seed, i) and every decision inside a batch depends only on the state at the start
+//! of the batch, so the result is the same on any number of threads. Most hypotheses are
+//! dropped after a few hundred nanoseconds: by the sample's fourth point, then by a probe of
+//! about a hundred correspondences, before the full score is computed.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use super::input::{Points, Prepared};
+use super::options::RansacOptions;
+use super::{WorldToCamera, p3p, refine};
+
+/// Correspondences in the pre-test that every surviving hypothesis must pass.
+const PROBE_SIZE: usize = 96;
+/// Batch sizes double from the first to the last, so easy frames stop after few hypotheses
+/// while hard ones amortise the parallel dispatch.
+const FIRST_BATCH: usize = 8;
+const LAST_BATCH: usize = 256;
+/// Inliers used by the local optimisation inside RANSAC (a stride subset of all of them).
+const LOCAL_OPTIMISATION_POINTS: usize = 192;
+const LOCAL_OPTIMISATION_ITERATIONS: usize = 4;
+/// Smallest pool the uncertainty-ordered sampling draws from.
+const MIN_POOL: usize = 8;
+/// A probe inlier count this many standard deviations below the best hypothesis's expected
+/// count rejects the hypothesis.
+const PROBE_SIGMAS: f64 = 2.0;
+
+/// The best hypothesis found.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Hypothesis {
+    pub pose: WorldToCamera,
+    /// MSAC cost over all correspondences.
+    pub cost: f64,
+    pub inliers: usize,
+    /// Which hypothesis it came from: breaks cost ties so results are order-independent.
+    index: usize,
+}
+
+pub(crate) struct RansacOutcome {
+    pub best: Option<Hypothesis>,
+    pub iterations: usize,
+}
+
+pub(crate) fn ransac(data: &Prepared, options: &RansacOptions) -> RansacOutcome {
+    let points = &data.points;
+    let n = points.len();
+    let tau2 = options.inlier_threshold_px * options.inlier_threshold_px;
+    let sampler = Sampler { n, order: data.order.as_deref(), growth: options.sampling_pool_growth };
+    let probe = points.subset(probe_indices(n, options.seed).into_iter());
+
+    let mut best: Option<Hypothesis> = None;
+    // Inliers of the best hypothesis among the first k correspondences of the sampling order.
+    let mut best_prefix_inliers: Vec<u32> = Vec::new();
+    let mut drawn = 0;
+    let mut batch = FIRST_BATCH;
+    loop {
+        let required = match &best {
+            None => options.max_iterations,
+            Some(_) => {
+                let pool = sampler.pool_size(drawn);
+                let ratio = best_prefix_inliers[pool] as f64 / pool as f64;
+                required_iterations(ratio, options.confidence)
+            }
+        };
+        if drawn >= required.clamp(options.min_iterations, options.max_iterations) {
+            break;
+        }
+        let end = (drawn + batch).min(options.max_iterations);
+        let probe_min = best.map_or(0, |b| probe_threshold(b.inliers as f64 / n as f64));
+        let generate = |i| hypothesis(points, &probe, &sampler, options.seed, i, tau2, probe_min);
+        let found =
+            (drawn..end).into_par_iter().with_min_len(4).filter_map(generate).reduce_with(better);
+        drawn = end;
+        batch = (batch * 2).min(LAST_BATCH);
+
+        // Later batches have higher indices, so a tie keeps the earlier best.
+        let Some(mut candidate) = found.filter(|c| best.is_none_or(|b| c.cost < b.cost)) else {
+            continue;
+        };
+        if options.local_optimisation {
+            locally_optimise(points, &mut candidate, options, tau2);
+        }
+        best_prefix_inliers = prefix_inliers(points, &sampler, &candidate.pose, tau2);
+        best = Some(candidate);
+    }
+    RansacOutcome { best, iterations: drawn }
+}
+
+/// One hypothesis from sample `index`, or `None` when it fails a pre-test.
+fn hypothesis(
+    points: &Points,
+    probe: &Points,
+    sampler: &Sampler<'_>,
+    seed: u64,
+    index: usize,
+    tau2: f64,
+    probe_min: usize,
+) -> Option<Hypothesis> {
+    let sample = sampler.draw(seed, index);
+    let bearings = [0, 1, 2].map(|k| points.bearing(sample[k]));
+    let world = [0, 1, 2].map(|k| points.world(sample[k]));
+    let solutions = p3p::lambda_twist(&bearings, &world);
+    // The fourth point picks the solution and must itself agree (as in DSAC*).
+    let (pose, check_error) = solutions
+        .as_slice()
+        .iter()
+        .map(|pose| (*pose, points.squared_error(sample[3], pose)))
+        .min_by(|a, b| a.1.total_cmp(&b.1))?;
+    if !(check_error < tau2) || probe.count_inliers(&pose, tau2) < probe_min {
+        return None;
+    }
+    let (cost, inliers) = points.msac(&pose, tau2);
+    Some(Hypothesis { pose, cost, inliers, index })
+}
+
+/// The better of two hypotheses: lower cost, then lower index.
+fn better(a: Hypothesis, b: Hypothesis) -> Hypothesis {
+    match a.cost.total_cmp(&b.cost).then(a.index.cmp(&b.index)) {
+        std::cmp::Ordering::Greater => b,
+        _ => a,
+    }
+}
+
+/// Least-squares polish of a new best hypothesis on a subset of its inliers; kept only if
+/// it lowers the cost over all correspondences.
+fn locally_optimise(points: &Points, hypothesis: &mut Hypothesis, options: &RansacOptions, tau2: f64) {
+    let inliers = points.inliers(&hypothesis.pose, tau2);
+    if inliers.len() < 6 {
+        return;
+    }
+    let stride = inliers.len().div_ceil(LOCAL_OPTIMISATION_POINTS);
+    let subset = points.subset(inliers.iter().copied().step_by(stride));
+    let polished =
+        refine::optimise(&subset, hypothesis.pose, &options.loss, LOCAL_OPTIMISATION_ITERATIONS).pose;
+    let (cost, count) = points.msac(&polished, tau2);
+    if cost < hypothesis.cost {
+        hypothesis.pose = polished;
+        hypothesis.cost = cost;
+        hypothesis.inliers = count;
+    }
+}
+
+/// Hypotheses needed so that, with inlier ratio `ratio`, at least one all-inlier sample of
+/// four was drawn with probability `confidence`.
+fn required_iterations(ratio: f64, confidence: f64) -> usize {
+    let all_inlier = ratio.powi(4);
+    if all_inlier >= 1.0 {
+        return 1;
+    }
+    if all_inlier <= 0.0 {
+        return usize::MAX;
+    }
+    let k = (1.0 - confidence).ln() / (-all_inlier).ln_1p();
+    if k.is_finite() { k.ceil().max(1.0) as usize } else { usize::MAX }
+}
+
+/// Minimum probe inliers for a hypothesis that could match the best one's inlier ratio.
+fn probe_threshold(ratio: f64) -> usize {
+    let expected = PROBE_SIZE as f64 * ratio;
+    let sd = (expected * (1.0 - ratio)).sqrt();
+    (expected - PROBE_SIGMAS * sd).floor().max(0.0) as usize
+}
+
+/// A fixed pseudo-random subset of the correspondences for the probe.
+fn probe_indices(n: usize, seed: u64) -> Vec<usize> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(u64::MAX);
+    let mut indices: Vec<usize> = (0..n).collect();
+    let take = PROBE_SIZE.min(n);
+    for i in 0..take {
+        let j = rng.random_range(i..n);
+        indices.swap(i, j);
+    }
+    indices.truncate(take);
+    indices
+}
+
+/// Running count of the hypothesis's inliers along the sampling order.
+fn prefix_inliers(points: &Points, sampler: &Sampler<'_>, pose: &WorldToCamera, tau2: f64) -> Vec<u32> {
+    let mut prefix = Vec::with_capacity(points.len() + 1);
+    prefix.push(0);
+    let mut count = 0;
+    for rank in 0..points.len() {
+        count += (points.squared_error(sampler.point_at(rank), pose) < tau2) as u32;
+        prefix.push(count);
+    }
+    prefix
+}
+
+/// Draws samples of four, uniformly or (PROSAC-style) from a pool of the least uncertain
+/// correspondences that grows with the hypothesis index: after `t` of `growth` hypotheses
+/// it holds about n (t / growth)^(1/4) points, the share at which a sample of four from the
+/// pool is as likely as ever to be all-inlier.
+struct Sampler<'a> {
+    n: usize,
+    order: Option<&'a [u32]>,
+    growth: usize,
+}
+
+impl Sampler<'_> {
+    fn pool_size(&self, index: usize) -> usize {
+        if self.order.is_none() {
+            return self.n;
+        }
+        let share = ((index + 1) as f64 / self.growth as f64).powf(0.25);
+        ((self.n as f64 * share).ceil() as usize).clamp(MIN_POOL.min(self.n), self.n)
+    }
+
+    fn point_at(&self, rank: usize) -> usize {
+        self.order.map_or(rank, |order| order[rank] as usize)
+    }
+
+    fn draw(&self, seed: u64, index: usize) -> [usize; 4] {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(index as u64);
+        let pool = self.pool_size(index);
+        let mut sample = [0usize; 4];
+        let mut len = 0;
+        while len < 4 {
+            let rank = rng.random_range(0..pool);
+            if !sample[..len].contains(&rank) {
+                sample[len] = rank;
+                len += 1;
+            }
+        }
+        sample.map(|rank| self.point_at(rank))
+    }
+}
