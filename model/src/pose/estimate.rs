@@ -19,6 +19,8 @@ pub struct PoseEstimate {
     /// Inliers of the final pose (or of the best hypothesis when not localized).
     pub inliers: usize,
     pub inlier_ratio: f64,
+    /// Image spread of the inliers (pixels, one sigma along the narrowest direction).
+    pub inlier_spread_px: f64,
     /// Reprojection error of the inliers, when there are any.
     pub reprojection_error_px: Option<ErrorStats>,
     /// One-sigma uncertainty of the refined pose, when it could be computed.
@@ -51,6 +53,8 @@ pub enum NotLocalizedReason {
     NoHypothesis,
     TooFewInliers { inliers: usize, required: usize },
     LowInlierRatio { ratio: f64, required: f64 },
+    /// The inliers are bunched in a small patch or along a line of the image.
+    ClusteredInliers { spread_px: f64, required: f64 },
     /// The inliers do not pin the pose down (e.g. all in a small image patch); no `pose_std`
     /// means the normal equations were singular.
     IllConditioned { pose_std: Option<PoseStd> },
@@ -65,6 +69,9 @@ impl fmt::Display for NotLocalizedReason {
             }
             NotLocalizedReason::LowInlierRatio { ratio, required } => {
                 write!(f, "inlier ratio {ratio:.3}, {required:.3} required")
+            }
+            NotLocalizedReason::ClusteredInliers { spread_px, required } => {
+                write!(f, "inliers spread {spread_px:.1} px, {required:.1} px required")
             }
             NotLocalizedReason::IllConditioned { pose_std: Some(std) } => write!(
                 f,

@@ -63,6 +63,7 @@ pub fn solve_pose(
         correspondences: n,
         inliers: 0,
         inlier_ratio: 0.0,
+        inlier_spread_px: 0.0,
         reprojection_error_px: None,
         pose_std: None,
         iterations: search.iterations,
@@ -79,6 +80,7 @@ pub fn solve_pose(
         refined.inliers.iter().map(|&i| points.squared_error(i, &refined.pose).sqrt()).collect();
     estimate.inliers = errors.len();
     estimate.inlier_ratio = errors.len() as f64 / n as f64;
+    estimate.inlier_spread_px = narrowest_spread_px(&inliers);
     estimate.reprojection_error_px = error_stats(&mut errors);
     estimate.refinement_iterations = refined.iterations;
     let std = refine::pose_std(&inliers, &refined.pose);
@@ -101,6 +103,11 @@ fn verdict(estimate: &PoseEstimate, options: &RansacOptions) -> Verdict {
             ratio: estimate.inlier_ratio,
             required: options.min_inlier_ratio,
         }
+    } else if estimate.inlier_spread_px < options.min_inlier_spread_px {
+        NotLocalizedReason::ClusteredInliers {
+            spread_px: estimate.inlier_spread_px,
+            required: options.min_inlier_spread_px,
+        }
     } else {
         match estimate.pose_std {
             Some(std)
@@ -113,6 +120,28 @@ fn verdict(estimate: &PoseEstimate, options: &RansacOptions) -> Verdict {
         }
     };
     Verdict::NotLocalized { reason }
+}
+
+/// Standard deviation of the pixels along their narrowest direction.
+fn narrowest_spread_px(points: &input::Points) -> f64 {
+    let n = points.len() as f64;
+    if n == 0.0 {
+        return 0.0;
+    }
+    let u: Vec<f64> = points.xn.iter().map(|x| x * points.fx).collect();
+    let v: Vec<f64> = points.yn.iter().map(|y| y * points.fy).collect();
+    let (mu, mv) = (u.iter().sum::<f64>() / n, v.iter().sum::<f64>() / n);
+    let (mut suu, mut suv, mut svv) = (0.0, 0.0, 0.0);
+    for (a, b) in u.iter().zip(&v) {
+        let (du, dv) = (a - mu, b - mv);
+        suu += du * du;
+        suv += du * dv;
+        svv += dv * dv;
+    }
+    let (suu, suv, svv) = (suu / n, suv / n, svv / n);
+    let half_trace = 0.5 * (suu + svv);
+    let gap = (0.25 * (suu - svv) * (suu - svv) + suv * suv).sqrt();
+    (half_trace - gap).max(0.0).sqrt()
 }
 
 fn error_stats(errors: &mut [f64]) -> Option<ErrorStats> {

@@ -37,6 +37,10 @@ pub struct RansacOptions {
     pub min_inliers: usize,
     /// A smaller inlier share than this: not localized.
     pub min_inlier_ratio: f64,
+    /// Smallest spread (pixels, one sigma along the narrowest image direction) of the inliers:
+    /// inliers bunched in a patch or along a line fit wrong poses as well as the right one,
+    /// and the local covariance does not see it.
+    pub min_inlier_spread_px: f64,
     /// Largest one-sigma rotation uncertainty (degrees) of an accepted pose.
     pub max_rotation_std_deg: f64,
     /// Largest one-sigma camera-position uncertainty (metres) of an accepted pose.
@@ -59,6 +63,7 @@ impl Default for RansacOptions {
             loss: RobustLoss::Cauchy { scale_px: 2.0 },
             min_inliers: 30,
             min_inlier_ratio: 0.03,
+            min_inlier_spread_px: 8.0,
             max_rotation_std_deg: 1.0,
             max_position_std_m: 0.1,
         }
@@ -84,6 +89,9 @@ impl RansacOptions {
         }
         if !(0.0..=1.0).contains(&self.min_inlier_ratio) {
             return bad("min_inlier_ratio must lie in [0, 1]");
+        }
+        if !(self.min_inlier_spread_px >= 0.0) {
+            return bad("min_inlier_spread_px must be >= 0");
         }
         if !positive(self.max_rotation_std_deg) || !positive(self.max_position_std_m) {
             return bad("max_rotation_std_deg and max_position_std_m must be positive");
