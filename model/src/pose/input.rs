@@ -3,7 +3,7 @@
 
 use nalgebra::{Matrix2, Matrix3, SymmetricEigen, Vector3};
 
-use super::WorldToCamera;
+use super::{WorldToCamera, vectorised};
 use crate::Error;
 use crate::camera::Intrinsics;
 
@@ -85,9 +85,12 @@ impl Prepared {
             fy,
         };
         let order = input.uncertainties.filter(|_| use_uncertainties).map(|sigma| {
-            let mut order: Vec<u32> = (0..n as u32).collect();
-            order.sort_by(|&a, &b| sigma[a as usize].total_cmp(&sigma[b as usize]));
-            order
+            // The bits of a non-negative float sort like the float (+ 0.0 turns -0 into +0);
+            // the index breaks ties, so the order is unique.
+            let mut keyed: Vec<(u64, u32)> =
+                sigma.iter().zip(0..).map(|(s, i)| ((s + 0.0).to_bits(), i)).collect();
+            keyed.sort_unstable();
+            keyed.into_iter().map(|(_, i)| i).collect()
         });
         Ok(Prepared { points, order })
     }
@@ -168,63 +171,83 @@ impl Points {
     }
 
     /// Squared reprojection error of correspondence `i` in pixels; infinite behind the camera.
-    #[inline]
     pub fn squared_error(&self, i: usize, pose: &WorldToCamera) -> f64 {
-        let r = &pose.rotation;
-        let t = &pose.translation;
-        let (x, y, z) = (self.wx[i], self.wy[i], self.wz[i]);
-        let cz = r[(2, 0)] * x + r[(2, 1)] * y + r[(2, 2)] * z + t.z;
-        if !(cz > 0.0) {
-            return f64::INFINITY;
-        }
-        let cx = r[(0, 0)] * x + r[(0, 1)] * y + r[(0, 2)] * z + t.x;
-        let cy = r[(1, 0)] * x + r[(1, 1)] * y + r[(1, 2)] * z + t.y;
-        let eu = self.fx * (cx / cz - self.xn[i]);
-        let ev = self.fy * (cy / cz - self.yn[i]);
-        eu * eu + ev * ev
+        let world = [self.wx[i], self.wy[i], self.wz[i]];
+        let (e2, in_front) =
+            Motion::new(pose).squared_error(self.fx, self.fy, [self.xn[i], self.yn[i]], world);
+        if in_front { e2 } else { f64::INFINITY }
     }
 
     /// MSAC score: the sum of squared errors truncated at `tau2` (lower is better), and the
     /// number of inliers.
     pub fn msac(&self, pose: &WorldToCamera, tau2: f64) -> (f64, usize) {
-        let m = Motion::new(pose);
-        let (fx, fy) = (self.fx, self.fy);
-        let mut cost = 0.0;
-        let mut inliers = 0usize;
-        let rows = self.xn.iter().zip(&self.yn).zip(self.wx.iter().zip(&self.wy).zip(&self.wz));
-        for ((&xn, &yn), ((&x, &y), &z)) in rows {
-            let (cx, cy, cz) = m.apply(x, y, z);
-            let inv_z = 1.0 / cz;
-            let eu = fx * (cx * inv_z - xn);
-            let ev = fy * (cy * inv_z - yn);
-            let e2 = eu * eu + ev * ev;
-            // Points behind the camera count as outliers; NaN from z = 0 fails both tests.
-            let inlier = cz > 0.0 && e2 < tau2;
-            cost += if inlier { e2 } else { tau2 };
-            inliers += inlier as usize;
-        }
-        (cost, inliers)
-    }
-
-    /// Number of inliers, without the divisions of `msac` (for quick pre-tests).
-    pub fn count_inliers(&self, pose: &WorldToCamera, tau2: f64) -> usize {
-        let m = Motion::new(pose);
-        let (fx, fy) = (self.fx, self.fy);
-        let rows = self.xn.iter().zip(&self.yn).zip(self.wx.iter().zip(&self.wy).zip(&self.wz));
-        rows.filter(|&((&xn, &yn), ((&x, &y), &z))| {
-            let (cx, cy, cz) = m.apply(x, y, z);
-            let eu = fx * (cx - xn * cz);
-            let ev = fy * (cy - yn * cz);
-            cz > 0.0 && eu * eu + ev * ev < tau2 * cz * cz
+        vectorised::run(|| {
+            let mut cost = [0.0; LANES];
+            let mut inliers = [0usize; LANES];
+            self.for_each_block(pose, |l, e2, in_front| {
+                let inlier = in_front && e2 < tau2;
+                cost[l] += if inlier { e2 } else { tau2 };
+                inliers[l] += inlier as usize;
+            });
+            (cost.iter().sum(), inliers.iter().sum())
         })
-        .count()
     }
 
-    /// Indices whose error is below `tau2`.
+    /// Number of inliers (for quick pre-tests on small subsets).
+    pub fn count_inliers(&self, pose: &WorldToCamera, tau2: f64) -> usize {
+        let mut inliers = [0usize; LANES];
+        self.for_each_block(pose, |l, e2, in_front| inliers[l] += (in_front && e2 < tau2) as usize);
+        inliers.iter().sum()
+    }
+
+    /// Squared reprojection errors in pixels of all correspondences; infinite behind the
+    /// camera.
+    pub fn squared_errors(&self, pose: &WorldToCamera) -> Vec<f64> {
+        vectorised::run(|| {
+            let mut errors = Vec::with_capacity(self.len());
+            self.for_each_block(pose, |_, e2, in_front| {
+                errors.push(if in_front { e2 } else { f64::INFINITY })
+            });
+            errors
+        })
+    }
+
+    /// Indices whose squared error is below `tau2`.
     pub fn inliers(&self, pose: &WorldToCamera, tau2: f64) -> Vec<usize> {
-        (0..self.len()).filter(|&i| self.squared_error(i, pose) < tau2).collect()
+        let errors = self.squared_errors(pose);
+        (0..errors.len()).filter(|&i| errors[i] < tau2).collect()
+    }
+
+    /// Calls `f(lane, squared error, in front of the camera)` for every correspondence in
+    /// order, in blocks of `LANES` with the lane index, so that reductions kept per lane
+    /// vectorise (a single floating-point sum cannot be reordered by the compiler).
+    #[inline(always)]
+    fn for_each_block(&self, pose: &WorldToCamera, mut f: impl FnMut(usize, f64, bool)) {
+        let m = Motion::new(pose);
+        let (fx, fy) = (self.fx, self.fy);
+        let (xn, _) = self.xn.as_chunks::<LANES>();
+        let (yn, _) = self.yn.as_chunks::<LANES>();
+        let (wx, _) = self.wx.as_chunks::<LANES>();
+        let (wy, _) = self.wy.as_chunks::<LANES>();
+        let (wz, _) = self.wz.as_chunks::<LANES>();
+        let blocks = xn.iter().zip(yn).zip(wx.iter().zip(wy).zip(wz));
+        for ((xs, ys), ((ax, ay), az)) in blocks {
+            for l in 0..LANES {
+                let (e2, in_front) = m.squared_error(fx, fy, [xs[l], ys[l]], [ax[l], ay[l], az[l]]);
+                f(l, e2, in_front);
+            }
+        }
+        let blocks = self.len() / LANES * LANES;
+        for i in blocks..self.len() {
+            let world = [self.wx[i], self.wy[i], self.wz[i]];
+            let (e2, in_front) = m.squared_error(fx, fy, [self.xn[i], self.yn[i]], world);
+            f(i - blocks, e2, in_front);
+        }
     }
 }
+
+/// Correspondences processed side by side in the scoring loops.
+pub(crate) const LANES: usize = 8;
 
 /// A pose unpacked into scalars for the hot loops.
 pub(crate) struct Motion {
@@ -249,6 +272,17 @@ impl Motion {
             ],
             t: [pose.translation.x, pose.translation.y, pose.translation.z],
         }
+    }
+
+    /// Squared pixel error of a correspondence and whether the point is in front of the
+    /// camera (z = 0 gives NaN, which fails any `<` test).
+    #[inline(always)]
+    pub fn squared_error(&self, fx: f64, fy: f64, normalised: [f64; 2], world: [f64; 3]) -> (f64, bool) {
+        let (cx, cy, cz) = self.apply(world[0], world[1], world[2]);
+        let inv_z = 1.0 / cz;
+        let eu = fx * (cx * inv_z - normalised[0]);
+        let ev = fy * (cy * inv_z - normalised[1]);
+        (eu * eu + ev * ev, cz > 0.0)
     }
 
     #[inline(always)]

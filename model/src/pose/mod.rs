@@ -14,6 +14,7 @@ mod options;
 pub mod p3p;
 mod ransac;
 mod refine;
+mod vectorised;
 
 use std::time::Instant;
 
@@ -76,8 +77,8 @@ pub fn solve_pose(
 
     let refined = refine::refine(points, best.pose, options);
     let inliers = points.subset(refined.inliers.iter().copied());
-    let mut errors: Vec<f64> =
-        refined.inliers.iter().map(|&i| points.squared_error(i, &refined.pose).sqrt()).collect();
+    let squared_errors = points.squared_errors(&refined.pose);
+    let mut errors: Vec<f64> = refined.inliers.iter().map(|&i| squared_errors[i].sqrt()).collect();
     estimate.inliers = errors.len();
     estimate.inlier_ratio = errors.len() as f64 / n as f64;
     estimate.inlier_spread_px = narrowest_spread_px(&inliers);

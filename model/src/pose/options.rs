@@ -52,15 +52,15 @@ impl Default for RansacOptions {
         RansacOptions {
             inlier_threshold_px: 6.0,
             confidence: 0.999,
-            min_iterations: 16,
+            min_iterations: 8,
             max_iterations: 100_000,
             seed: 0,
             use_uncertainties: true,
-            sampling_pool_growth: 20_000,
+            sampling_pool_growth: 200_000,
             local_optimisation: true,
             refine_rounds: 10,
             refine_iterations: 10,
-            loss: RobustLoss::Cauchy { scale_px: 2.0 },
+            loss: RobustLoss::Huber { scale_px: 3.0 },
             min_inliers: 30,
             min_inlier_ratio: 0.03,
             min_inlier_spread_px: 8.0,
@@ -117,28 +117,6 @@ impl RobustLoss {
     pub fn scale_px(&self) -> f64 {
         match *self {
             RobustLoss::Huber { scale_px } | RobustLoss::Cauchy { scale_px } => scale_px,
-        }
-    }
-
-    /// The loss of a squared error and its derivative (the IRLS weight), both scaled so that
-    /// small errors cost `e^2` with weight 1.
-    #[inline]
-    pub(crate) fn cost_and_weight(&self, squared_error: f64) -> (f64, f64) {
-        match *self {
-            RobustLoss::Huber { scale_px } => {
-                let c2 = scale_px * scale_px;
-                if squared_error <= c2 {
-                    (squared_error, 1.0)
-                } else {
-                    let e = squared_error.sqrt();
-                    (2.0 * scale_px * e - c2, scale_px / e)
-                }
-            }
-            RobustLoss::Cauchy { scale_px } => {
-                let c2 = scale_px * scale_px;
-                let ratio = squared_error / c2;
-                (c2 * ratio.ln_1p(), 1.0 / (1.0 + ratio))
-            }
         }
     }
 }

@@ -55,18 +55,13 @@ pub(crate) fn ransac(data: &Prepared, options: &RansacOptions) -> RansacOutcome 
     let mut best: Option<Hypothesis> = None;
     // Inliers of the best hypothesis among the first k correspondences of the sampling order.
     let mut best_prefix_inliers: Vec<u32> = Vec::new();
+    // log P(no drawn sample was all-inlier w.r.t. the best hypothesis's inliers).
+    let mut log_miss = 0.0;
+    let log_tolerance = (1.0 - options.confidence).ln();
     let mut drawn = 0;
     let mut batch = FIRST_BATCH;
-    loop {
-        let required = match &best {
-            None => options.max_iterations,
-            Some(_) => {
-                let pool = sampler.pool_size(drawn);
-                let ratio = best_prefix_inliers[pool] as f64 / pool as f64;
-                required_iterations(ratio, options.confidence)
-            }
-        };
-        if drawn >= required.clamp(options.min_iterations, options.max_iterations) {
+    while drawn < options.max_iterations {
+        if best.is_some() && drawn >= options.min_iterations && log_miss <= log_tolerance {
             break;
         }
         let end = (drawn + batch).min(options.max_iterations);
@@ -74,18 +69,24 @@ pub(crate) fn ransac(data: &Prepared, options: &RansacOptions) -> RansacOutcome 
         let generate = |i| hypothesis(points, &probe, &sampler, options.seed, i, tau2, probe_min);
         let found =
             (drawn..end).into_par_iter().with_min_len(4).filter_map(generate).reduce_with(better);
-        drawn = end;
         batch = (batch * 2).min(LAST_BATCH);
 
         // Later batches have higher indices, so a tie keeps the earlier best.
-        let Some(mut candidate) = found.filter(|c| best.is_none_or(|b| c.cost < b.cost)) else {
-            continue;
-        };
-        if options.local_optimisation {
-            locally_optimise(points, &mut candidate, options, tau2);
+        match found.filter(|c| best.is_none_or(|b| c.cost < b.cost)) {
+            Some(mut candidate) => {
+                if options.local_optimisation {
+                    locally_optimise(points, &mut candidate, options, tau2);
+                }
+                best_prefix_inliers = prefix_inliers(points, &sampler, &candidate.pose, tau2);
+                best = Some(candidate);
+                log_miss = sampler.log_miss_probability(0..end, &best_prefix_inliers);
+            }
+            None if best.is_some() => {
+                log_miss += sampler.log_miss_probability(drawn..end, &best_prefix_inliers);
+            }
+            None => {}
         }
-        best_prefix_inliers = prefix_inliers(points, &sampler, &candidate.pose, tau2);
-        best = Some(candidate);
+        drawn = end;
     }
     RansacOutcome { best, iterations: drawn }
 }
@@ -144,20 +145,6 @@ fn locally_optimise(points: &Points, hypothesis: &mut Hypothesis, options: &Rans
     }
 }
 
-/// Hypotheses needed so that, with inlier ratio `ratio`, at least one all-inlier sample of
-/// four was drawn with probability `confidence`.
-fn required_iterations(ratio: f64, confidence: f64) -> usize {
-    let all_inlier = ratio.powi(4);
-    if all_inlier >= 1.0 {
-        return 1;
-    }
-    if all_inlier <= 0.0 {
-        return usize::MAX;
-    }
-    let k = (1.0 - confidence).ln() / (-all_inlier).ln_1p();
-    if k.is_finite() { k.ceil().max(1.0) as usize } else { usize::MAX }
-}
-
 /// Minimum probe inliers for a hypothesis that could match the best one's inlier ratio.
 fn probe_threshold(ratio: f64) -> usize {
     let expected = PROBE_SIZE as f64 * ratio;
@@ -208,6 +195,22 @@ impl Sampler<'_> {
         }
         let share = ((index + 1) as f64 / self.growth as f64).powf(0.25);
         ((self.n as f64 * share).ceil() as usize).clamp(MIN_POOL.min(self.n), self.n)
+    }
+
+    /// log of the probability that none of the samples `range` was all-inlier, for a
+    /// hypothesis with `prefix_inliers[k]` inliers among the first k points of the order.
+    /// Summing per sample covers any mix of pool sizes: that is the RANSAC stopping rule
+    /// for uniform sampling and PROSAC's for the growing pool.
+    fn log_miss_probability(&self, range: std::ops::Range<usize>, prefix_inliers: &[u32]) -> f64 {
+        let miss = |pool: usize| {
+            let inliers = prefix_inliers[pool] as f64;
+            let all_inlier: f64 = (0..4).map(|j| ((inliers - j as f64) / (pool - j) as f64).max(0.0)).product();
+            (-all_inlier).ln_1p()
+        };
+        match self.order {
+            None => range.len() as f64 * miss(self.n),
+            Some(_) => range.map(|i| miss(self.pool_size(i))).sum(),
+        }
     }
 
     fn point_at(&self, rank: usize) -> usize {

@@ -9,7 +9,7 @@
 use nalgebra::{Matrix6, Rotation3, Vector3, Vector6};
 use rayon::prelude::*;
 
-use super::WorldToCamera;
+use super::{WorldToCamera, vectorised};
 use super::input::{Motion, Points};
 use super::options::{RansacOptions, RobustLoss};
 
@@ -49,7 +49,9 @@ pub(crate) fn optimise(
             damping = (damping * 0.1).max(1e-10);
             let tiny_step = step.fixed_rows::<3>(0).norm() < 1e-10
                 && step.fixed_rows::<3>(3).norm() < 1e-10 * (1.0 + pose.translation.norm());
-            if tiny_step || decrease <= 1e-10 * current.cost {
+            // Gauss-Newton converges quadratically near the minimum: a relative decrease this
+            // small moves the pose far below the noise.
+            if tiny_step || decrease <= 1e-6 * current.cost {
                 break;
             }
         } else {
@@ -130,10 +132,20 @@ struct Normal {
 
 /// `loss: None` gives plain least squares (for the covariance).
 fn normal_equations(points: &Points, pose: &WorldToCamera, loss: Option<&RobustLoss>) -> Normal {
+    match loss {
+        None => chunked(points, pose, &Squared),
+        Some(&RobustLoss::Huber { scale_px }) => chunked(points, pose, &Huber { scale: scale_px }),
+        Some(&RobustLoss::Cauchy { scale_px }) => {
+            chunked(points, pose, &Cauchy { scale2: scale_px * scale_px })
+        }
+    }
+}
+
+fn chunked<K: Kernel>(points: &Points, pose: &WorldToCamera, kernel: &K) -> Normal {
     let motion = Motion::new(pose);
     let chunk = |c: usize| {
         let range = c * CHUNK..((c + 1) * CHUNK).min(points.len());
-        accumulate(points, &motion, loss, range)
+        vectorised::run(|| accumulate(points, &motion, kernel, range))
     };
     let chunks = points.len().div_ceil(CHUNK);
     let partial: Vec<Normal> = if points.len() >= PARALLEL_MIN {
@@ -145,39 +157,143 @@ fn normal_equations(points: &Points, pose: &WorldToCamera, loss: Option<&RobustL
     partial.into_iter().fold(zero, |s, p| Normal { h: s.h + p.h, g: s.g + p.g, cost: s.cost + p.cost })
 }
 
-fn accumulate(
+/// Correspondences processed side by side: the per-lane arithmetic is written so that the
+/// compiler turns it into SIMD.
+const LANES: usize = 8;
+
+/// A robust loss in the form the vectorised loop wants: per squared error the IRLS weight and
+/// a per-lane cost term, and how a block of terms becomes cost.
+trait Kernel: Sync {
+    /// The cost term of a padding lane.
+    const PAD: f64;
+    fn weight_and_term(&self, squared_error: f64) -> (f64, f64);
+    fn block_cost(&self, terms: &[f64; LANES]) -> f64;
+}
+
+struct Squared;
+struct Huber {
+    scale: f64,
+}
+/// The terms are `1 + e^2 / c^2`; one logarithm of their product per block replaces eight.
+struct Cauchy {
+    scale2: f64,
+}
+
+impl Kernel for Squared {
+    const PAD: f64 = 0.0;
+    #[inline(always)]
+    fn weight_and_term(&self, squared_error: f64) -> (f64, f64) {
+        (1.0, squared_error)
+    }
+    #[inline(always)]
+    fn block_cost(&self, terms: &[f64; LANES]) -> f64 {
+        terms.iter().sum()
+    }
+}
+
+impl Kernel for Huber {
+    const PAD: f64 = 0.0;
+    #[inline(always)]
+    fn weight_and_term(&self, squared_error: f64) -> (f64, f64) {
+        let e = squared_error.sqrt();
+        let inside = e <= self.scale;
+        let weight = if inside { 1.0 } else { self.scale / e };
+        let term = if inside { squared_error } else { 2.0 * self.scale * e - self.scale * self.scale };
+        (weight, term)
+    }
+    #[inline(always)]
+    fn block_cost(&self, terms: &[f64; LANES]) -> f64 {
+        terms.iter().sum()
+    }
+}
+
+impl Kernel for Cauchy {
+    const PAD: f64 = 1.0;
+    #[inline(always)]
+    fn weight_and_term(&self, squared_error: f64) -> (f64, f64) {
+        let term = 1.0 + squared_error / self.scale2;
+        (1.0 / term, term)
+    }
+    #[inline(always)]
+    fn block_cost(&self, terms: &[f64; LANES]) -> f64 {
+        self.scale2 * terms.iter().product::<f64>().ln()
+    }
+}
+
+#[inline(always)]
+fn accumulate<K: Kernel>(
     points: &Points,
     motion: &Motion,
-    loss: Option<&RobustLoss>,
+    kernel: &K,
     range: std::ops::Range<usize>,
 ) -> Normal {
     let (fx, fy) = (points.fx, points.fy);
-    let mut h = [[0.0f64; 6]; 6];
-    let mut g = [0.0f64; 6];
+    // 21 entries of the upper triangle of H, then the 6 of g, per lane.
+    let mut sums = [[0.0f64; LANES]; 27];
     let mut cost = 0.0;
-    for i in range {
-        let (x, y, z) = motion.apply(points.wx[i], points.wy[i], points.wz[i]);
-        if !(z > 0.0) {
-            continue;
-        }
-        let inv_z = 1.0 / z;
-        let (u, v) = (x * inv_z, y * inv_z);
-        let eu = fx * (u - points.xn[i]);
-        let ev = fy * (v - points.yn[i]);
-        let e2 = eu * eu + ev * ev;
-        let (rho, w) = loss.map_or((e2, 1.0), |l| l.cost_and_weight(e2));
-        cost += rho;
-        // d(eu, ev) / d(w, dt) for Xc' = Xc + w x Xc + dt.
-        let ju = [-fx * u * v, fx * (1.0 + u * u), -fx * v, fx * inv_z, 0.0, -fx * u * inv_z];
-        let jv = [-fy * (1.0 + v * v), fy * u * v, fy * u, 0.0, fy * inv_z, -fy * v * inv_z];
-        for a in 0..6 {
-            let (wu, wv) = (w * ju[a], w * jv[a]);
-            g[a] += wu * eu + wv * ev;
-            for b in a..6 {
-                h[a][b] += wu * ju[b] + wv * jv[b];
+    let mut start = range.start;
+    while start < range.end {
+        let len = (range.end - start).min(LANES);
+        let load = |v: &[f64]| {
+            let mut lanes = [0.0; LANES];
+            lanes[..len].copy_from_slice(&v[start..start + len]);
+            lanes
+        };
+        let (xn, yn) = (load(&points.xn), load(&points.yn));
+        let (wx, wy, wz) = (load(&points.wx), load(&points.wy), load(&points.wz));
+        let mut jacobian = [[0.0f64; LANES]; 12];
+        let mut residual = [[0.0f64; LANES]; 2];
+        let mut weight = [0.0f64; LANES];
+        let mut terms = [K::PAD; LANES];
+        for l in 0..LANES {
+            let (x, y, z) = motion.apply(wx[l], wy[l], wz[l]);
+            // Padding lanes and points behind the camera get weight 0 and finite values.
+            let valid = l < len && z > 0.0;
+            let inv_z = if valid { 1.0 / z } else { 1.0 };
+            let (u, v) = (x * inv_z, y * inv_z);
+            let eu = fx * (u - xn[l]);
+            let ev = fy * (v - yn[l]);
+            let (w, term) = kernel.weight_and_term(eu * eu + ev * ev);
+            weight[l] = if valid { w } else { 0.0 };
+            terms[l] = if valid { term } else { K::PAD };
+            residual[0][l] = eu;
+            residual[1][l] = ev;
+            // d(eu, ev) / d(w, dt) for Xc' = Xc + w x Xc + dt.
+            let d_u = [-fx * u * v, fx * (1.0 + u * u), -fx * v, fx * inv_z, 0.0, -fx * u * inv_z];
+            let d_v = [-fy * (1.0 + v * v), fy * u * v, fy * u, 0.0, fy * inv_z, -fy * v * inv_z];
+            for k in 0..6 {
+                jacobian[k][l] = d_u[k];
+                jacobian[6 + k][l] = d_v[k];
             }
         }
+        let mut entry = 0;
+        for a in 0..6 {
+            for b in a..6 {
+                for l in 0..LANES {
+                    sums[entry][l] += weight[l]
+                        * (jacobian[a][l] * jacobian[b][l] + jacobian[6 + a][l] * jacobian[6 + b][l]);
+                }
+                entry += 1;
+            }
+        }
+        for a in 0..6 {
+            for l in 0..LANES {
+                sums[21 + a][l] +=
+                    weight[l] * (jacobian[a][l] * residual[0][l] + jacobian[6 + a][l] * residual[1][l]);
+            }
+        }
+        cost += kernel.block_cost(&terms);
+        start += len;
     }
-    let h = Matrix6::from_fn(|a, b| if a <= b { h[a][b] } else { h[b][a] });
-    Normal { h, g: Vector6::from(g), cost }
+    let total = |k: usize| sums[k].iter().sum::<f64>();
+    let mut h = Matrix6::zeros();
+    let mut entry = 0;
+    for a in 0..6 {
+        for b in a..6 {
+            h[(a, b)] = total(entry);
+            h[(b, a)] = h[(a, b)];
+            entry += 1;
+        }
+    }
+    Normal { h, g: Vector6::from_fn(|a, _| total(21 + a)), cost }
 }

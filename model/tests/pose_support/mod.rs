@@ -1,4 +1,7 @@
 //! Synthetic correspondence sets for the pose tests: a camera somewhere in a room looking at
+
+// Each test file uses a part of this module.
+#![allow(dead_code)]
 //! points 1-6 m away, with optional pixel noise and outliers.
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
