@@ -1,8 +1,8 @@
 //! Synthetic correspondence sets for the pose tests: a camera somewhere in a room looking at
+//! points 1-6 m away, with optional pixel noise and outliers.
 
 // Each test file uses a part of this module.
 #![allow(dead_code)]
-//! points 1-6 m away, with optional pixel noise and outliers.
 
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use ofvl_model::camera::Intrinsics;
