@@ -6,6 +6,7 @@ pub mod dataset;
 mod error;
 pub mod model_dir;
 pub mod net;
+pub mod pose;
 pub mod synth;
 
 pub use error::Error;

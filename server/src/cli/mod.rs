@@ -8,6 +8,7 @@ use ofvl_model::dataset::Dataset;
 
 mod add_scene;
 mod serve;
+mod solve_pose;
 mod synth;
 mod train_base;
 
@@ -25,6 +26,8 @@ enum Command {
     Serve(serve::ServeArgs),
     /// Render synthetic indoor RGB-D scenes in the 7-Scenes layout.
     Synth(synth::SynthArgs),
+    /// Solve camera poses from 2D-3D correspondences in a JSON file; prints JSON.
+    SolvePose(solve_pose::SolvePoseArgs),
     /// Train a base model jointly on several scenes.
     TrainBase(train_base::TrainBaseArgs),
     /// Learn a new scene against a frozen base model.
@@ -36,6 +39,7 @@ impl Cli {
         match self.command {
             Command::Serve(args) => serve::run(&args),
             Command::Synth(args) => synth::run(&args),
+            Command::SolvePose(args) => solve_pose::run(&args),
             Command::TrainBase(args) => train_base::run(&args),
             Command::AddScene(args) => add_scene::run(&args),
         }
