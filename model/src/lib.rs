@@ -4,6 +4,7 @@
 pub mod camera;
 pub mod dataset;
 mod error;
+pub mod localize;
 pub mod model_dir;
 pub mod net;
 pub mod pose;

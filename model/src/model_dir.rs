@@ -7,6 +7,7 @@
 //! DIR/shared.safetensors     the shared blob (architecture, scores, shared weights)
 //! DIR/scenes/NAME.safetensors one scene blob per scene
 //! DIR/checkpoint.safetensors  joint training state, for resuming
+//! DIR/evaluations/NAME.json   test-split evaluation of each scene
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -15,6 +16,7 @@ use candle_core::Device;
 use serde::{Deserialize, Serialize};
 
 use crate::Error;
+use crate::localize::Evaluation;
 use crate::net::{MultiSceneNet, export};
 
 pub const MANIFEST_FILE: &str = "model.json";
@@ -58,6 +60,28 @@ impl ModelDir {
 
     pub fn checkpoint_path(&self) -> PathBuf {
         self.root.join("checkpoint.safetensors")
+    }
+
+    /// The test-split evaluation of a scene, written by `ofvl eval`.
+    pub fn evaluation_path(&self, name: &str) -> PathBuf {
+        self.root.join("evaluations").join(format!("{name}.json"))
+    }
+
+    pub fn write_evaluation(&self, name: &str, evaluation: &Evaluation) -> Result<(), Error> {
+        let text = serde_json::to_string_pretty(evaluation).expect("evaluation serializes");
+        export::write_atomic(&self.evaluation_path(name), text.as_bytes())
+    }
+
+    /// The scene's evaluation, if one was written.
+    pub fn read_evaluation(&self, name: &str) -> Result<Option<Evaluation>, Error> {
+        let path = self.evaluation_path(name);
+        match std::fs::read_to_string(&path) {
+            Ok(text) => serde_json::from_str(&text)
+                .map(Some)
+                .map_err(|e| Error::bad_file(&path, e.to_string())),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(Error::io(&path, e)),
+        }
     }
 
     pub fn manifest_path(&self) -> PathBuf {

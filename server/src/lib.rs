@@ -2,3 +2,4 @@
 //! (`src/main.rs`) is its command line; end-to-end tests drive this library in-process.
 
 pub mod http;
+pub mod models;

@@ -277,7 +277,13 @@ impl Motion {
     /// Squared pixel error of a correspondence and whether the point is in front of the
     /// camera (z = 0 gives NaN, which fails any `<` test).
     #[inline(always)]
-    pub fn squared_error(&self, fx: f64, fy: f64, normalised: [f64; 2], world: [f64; 3]) -> (f64, bool) {
+    pub fn squared_error(
+        &self,
+        fx: f64,
+        fy: f64,
+        normalised: [f64; 2],
+        world: [f64; 3],
+    ) -> (f64, bool) {
         let (cx, cy, cz) = self.apply(world[0], world[1], world[2]);
         let inv_z = 1.0 / cz;
         let eu = fx * (cx * inv_z - normalised[0]);

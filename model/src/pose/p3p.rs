@@ -41,8 +41,9 @@ pub fn lambda_twist(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) ->
     let d13 = x1 - x3;
     let d12xd13 = d12.cross(&d13);
     // The world triangle basis; singular when the three points are collinear or coincide.
-    let Some(world_basis_inv) =
-        Matrix3::from_columns(&[d12, d13, d12xd13]).try_inverse().filter(|m| m.iter().all(|v| v.is_finite()))
+    let Some(world_basis_inv) = Matrix3::from_columns(&[d12, d13, d12xd13])
+        .try_inverse()
+        .filter(|m| m.iter().all(|v| v.is_finite()))
     else {
         return solutions;
     };

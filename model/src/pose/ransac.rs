@@ -128,7 +128,12 @@ fn better(a: Hypothesis, b: Hypothesis) -> Hypothesis {
 
 /// Least-squares polish of a new best hypothesis on a subset of its inliers; kept only if
 /// it lowers the cost over all correspondences.
-fn locally_optimise(points: &Points, hypothesis: &mut Hypothesis, options: &RansacOptions, tau2: f64) {
+fn locally_optimise(
+    points: &Points,
+    hypothesis: &mut Hypothesis,
+    options: &RansacOptions,
+    tau2: f64,
+) {
     let inliers = points.inliers(&hypothesis.pose, tau2);
     if inliers.len() < 6 {
         return;
@@ -136,7 +141,8 @@ fn locally_optimise(points: &Points, hypothesis: &mut Hypothesis, options: &Rans
     let stride = inliers.len().div_ceil(LOCAL_OPTIMISATION_POINTS);
     let subset = points.subset(inliers.iter().copied().step_by(stride));
     let polished =
-        refine::optimise(&subset, hypothesis.pose, &options.loss, LOCAL_OPTIMISATION_ITERATIONS).pose;
+        refine::optimise(&subset, hypothesis.pose, &options.loss, LOCAL_OPTIMISATION_ITERATIONS)
+            .pose;
     let (cost, count) = points.msac(&polished, tau2);
     if cost < hypothesis.cost {
         hypothesis.pose = polished;
@@ -167,7 +173,12 @@ fn probe_indices(n: usize, seed: u64) -> Vec<usize> {
 }
 
 /// Running count of the hypothesis's inliers along the sampling order.
-fn prefix_inliers(points: &Points, sampler: &Sampler<'_>, pose: &WorldToCamera, tau2: f64) -> Vec<u32> {
+fn prefix_inliers(
+    points: &Points,
+    sampler: &Sampler<'_>,
+    pose: &WorldToCamera,
+    tau2: f64,
+) -> Vec<u32> {
     let mut prefix = Vec::with_capacity(points.len() + 1);
     prefix.push(0);
     let mut count = 0;
@@ -204,7 +215,8 @@ impl Sampler<'_> {
     fn log_miss_probability(&self, range: std::ops::Range<usize>, prefix_inliers: &[u32]) -> f64 {
         let miss = |pool: usize| {
             let inliers = prefix_inliers[pool] as f64;
-            let all_inlier: f64 = (0..4).map(|j| ((inliers - j as f64) / (pool - j) as f64).max(0.0)).product();
+            let all_inlier: f64 =
+                (0..4).map(|j| ((inliers - j as f64) / (pool - j) as f64).max(0.0)).product();
             (-all_inlier).ln_1p()
         };
         match self.order {

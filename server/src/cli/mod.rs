@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand};
 use ofvl_model::dataset::Dataset;
 
 mod add_scene;
+mod eval;
 mod serve;
 mod solve_pose;
 mod synth;
@@ -32,6 +33,8 @@ enum Command {
     TrainBase(train_base::TrainBaseArgs),
     /// Learn a new scene against a frozen base model.
     AddScene(add_scene::AddSceneArgs),
+    /// Evaluate a scene's test split: median errors and 5cm/5deg.
+    Eval(eval::EvalArgs),
 }
 
 impl Cli {
@@ -42,6 +45,7 @@ impl Cli {
             Command::SolvePose(args) => solve_pose::run(&args),
             Command::TrainBase(args) => train_base::run(&args),
             Command::AddScene(args) => add_scene::run(&args),
+            Command::Eval(args) => eval::run(&args),
         }
     }
 }

@@ -6,6 +6,7 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use ofvl_server::http::{self, AccessPolicy, AppState, Limits, Metrics};
+use ofvl_server::models::ModelCache;
 
 #[derive(clap::Args)]
 pub struct ServeArgs {
@@ -25,6 +26,9 @@ pub struct ServeArgs {
     /// Bearer token that state-changing requests must carry; unset leaves the service open.
     #[arg(long, env = "OFVL_TOKEN", hide_env_values = true)]
     token: Option<String>,
+    /// Memory for cached scene networks, in MiB of scene blobs.
+    #[arg(long, env = "OFVL_CACHE_MB", default_value_t = 256)]
+    cache_mb: usize,
     /// Require the token for read requests too.
     #[arg(long, env = "OFVL_GUARD_READS")]
     guard_reads: bool,
@@ -55,6 +59,10 @@ pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
         access: AccessPolicy { token: args.token.clone(), guard_reads: args.guard_reads },
         limits: Limits::default(),
         metrics: Metrics::default(),
+        models: ModelCache::new(registry.clone(), args.cache_mb << 20),
+        localize_permits: tokio::sync::Semaphore::new(
+            std::thread::available_parallelism().map_or(2, |n| n.get()),
+        ),
         registry,
     });
     runtime.block_on(async {

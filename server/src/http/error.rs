@@ -24,6 +24,10 @@ pub enum ApiError {
     UnsupportedMediaType(String),
     #[error("{0}")]
     Unprocessable(String),
+    #[error("{0}")]
+    InvalidImage(String),
+    #[error("{0}")]
+    InvalidIntrinsics(String),
     #[error("not ready: {0}")]
     Unavailable(String),
     #[error("internal error: {0}")]
@@ -43,9 +47,22 @@ impl ApiError {
             ApiError::UnsupportedMediaType(_) => {
                 (StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported_media_type")
             }
+            ApiError::InvalidImage(_) => (StatusCode::BAD_REQUEST, "invalid_image"),
+            ApiError::InvalidIntrinsics(_) => (StatusCode::BAD_REQUEST, "invalid_intrinsics"),
             ApiError::Unprocessable(_) => (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
             ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "unavailable"),
             ApiError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),
+        }
+    }
+}
+
+impl ApiError {
+    /// Maps axum's rejection of a request body (too large, malformed, cut short) to ours.
+    pub fn from_body_rejection(status: StatusCode, text: String, limit: usize) -> Self {
+        if status == StatusCode::PAYLOAD_TOO_LARGE {
+            ApiError::PayloadTooLarge { limit }
+        } else {
+            ApiError::BadRequest(format!("reading the request body: {text}"))
         }
     }
 }

@@ -7,13 +7,14 @@
 mod catalogue;
 mod error;
 mod health;
+mod localize;
 mod metrics;
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use axum::Router;
-use axum::extract::{MatchedPath, Request, State};
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::http::{Method, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
@@ -51,6 +52,9 @@ pub struct AppState {
     pub limits: Limits,
     pub metrics: Metrics,
     pub registry: ofvl_registry::Registry,
+    pub models: crate::models::ModelCache,
+    /// Bounds the localizations computing at once to the cores there are.
+    pub localize_permits: tokio::sync::Semaphore,
 }
 
 pub fn router(state: Arc<AppState>) -> Router {
@@ -62,10 +66,13 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/v1/scenes", get(catalogue::list_scenes))
         .route("/v1/scenes/{id}", get(catalogue::get_scene).delete(catalogue::delete_scene))
         .route("/v1/scenes/{id}/rollback", post(catalogue::rollback_scene))
+        .route("/v1/scenes/{id}/localize", post(localize::localize_one))
+        .route("/v1/scenes/{id}/localize/batch", post(localize::localize_batch))
         .route("/v1/storage", get(catalogue::storage))
         .route("/v1/jobs", get(catalogue::list_jobs))
         .route("/v1/jobs/{id}", get(catalogue::get_job).delete(catalogue::cancel_job))
         .route("/v1/jobs/{id}/events", get(catalogue::job_events))
+        .layer(DefaultBodyLimit::max(state.limits.max_body_bytes))
         .layer(middleware::from_fn_with_state(state.clone(), require_token))
         .layer(middleware::from_fn_with_state(state.clone(), record_latency))
         .layer(TimeoutLayer::with_status_code(axum::http::StatusCode::GATEWAY_TIMEOUT, timeout))

@@ -1,0 +1,91 @@
+//! `ofvl eval`: localize every test frame of a scene and report the pose errors.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use candle_core::{DType, Device};
+use indicatif::{ProgressBar, ProgressStyle};
+use ofvl_model::dataset::{Dataset, Split};
+use ofvl_model::localize::evaluate;
+use ofvl_model::model_dir::ModelDir;
+use ofvl_model::net::InferenceNet;
+use ofvl_model::pose::RansacOptions;
+use ofvl_model::pose::metrics::Threshold;
+
+/// Localize the test split of a scene of BASE and report median errors and the share of
+/// frames within 5 cm / 5 deg (plus any --within thresholds); the result is also written to
+/// BASE/evaluations/NAME.json, where the service picks it up.
+#[derive(clap::Args)]
+pub struct EvalArgs {
+    /// Model folder.
+    #[arg(long)]
+    base: PathBuf,
+    /// Scene folder (its test split is evaluated).
+    #[arg(long)]
+    scene: PathBuf,
+    /// Scene name in the model; default: the folder's name.
+    #[arg(long)]
+    name: Option<String>,
+    /// Extra thresholds as CM,DEG (e.g. --within 10,10 --within 2,2).
+    #[arg(long, value_parser = parse_threshold)]
+    within: Vec<Threshold>,
+    /// Evaluate at most this many frames, evenly spread over the split.
+    #[arg(long)]
+    max_frames: Option<usize>,
+}
+
+fn parse_threshold(text: &str) -> Result<Threshold, String> {
+    let (cm, deg) = text.split_once(',').ok_or("expected CM,DEG")?;
+    let number = |s: &str| s.trim().parse::<f64>().map_err(|e| format!("{s:?}: {e}"));
+    Ok(Threshold { translation_m: number(cm)? / 100.0, rotation_deg: number(deg)? })
+}
+
+pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
+    let dir = ModelDir::new(&args.base);
+    let (net, _) =
+        dir.load(&Device::Cpu).with_context(|| format!("loading model {}", args.base.display()))?;
+    let name = match &args.name {
+        Some(name) => name.clone(),
+        None => super::folder_name(&args.scene)?,
+    };
+    let scene = net.scene_index(&name)?;
+    let net = InferenceNet::new(&net, scene, DType::F32)?;
+    let mut frames = Dataset::open(&args.scene, Split::Test)?.frames;
+    if let Some(max) = args.max_frames.filter(|&m| m > 0 && m < frames.len()) {
+        let stride = frames.len() as f64 / max as f64;
+        frames = (0..max).map(|i| frames[(i as f64 * stride) as usize].clone()).collect();
+    }
+    let bar = ProgressBar::new(frames.len() as u64);
+    bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")?);
+    let mut localized = 0;
+    let evaluation =
+        evaluate(&net, &frames, &RansacOptions::default(), &args.within, |_, result| {
+            localized += usize::from(result.error.is_some());
+            bar.inc(1);
+            bar.set_message(format!("{localized} localized"));
+        })?;
+    bar.finish_and_clear();
+    dir.write_evaluation(&name, &evaluation)?;
+    let summary = &evaluation.summary;
+    let shares: Vec<String> = summary
+        .within
+        .iter()
+        .map(|w| {
+            format!(
+                "{:.1}% within {}cm/{}deg",
+                100.0 * w.share,
+                w.threshold.translation_m * 100.0,
+                w.threshold.rotation_deg
+            )
+        })
+        .collect();
+    println!(
+        "{name}: {} frames, {} localized, median {:.1} cm / {:.2} deg, {}",
+        summary.frames,
+        summary.localized,
+        summary.median_translation_m * 100.0,
+        summary.median_rotation_deg,
+        shares.join(", ")
+    );
+    Ok(())
+}

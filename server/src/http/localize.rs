@@ -1,0 +1,350 @@
+//! `POST /v1/scenes/{id}/localize` and its batch form: images in, camera poses out.
+//!
+//! Single frame: the raw body is a JPEG or PNG (`Content-Type: image/jpeg | image/png`) with
+//! optional query `fx, fy, cx, cy`, or `multipart/form-data` with an `image` part and an
+//! optional `intrinsics` part (JSON `{"fx", "fy", "cx", "cy"}`). Without intrinsics the
+//! 7-Scenes camera scaled to the image width is assumed (f = 525 * width / 640, principal
+//! point at the centre). Batch: multipart with several `image` parts and an optional
+//! `intrinsics` part holding one object for all or an array with one per image.
+
+use std::io::Cursor;
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::Json;
+use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
+use axum::http::header::CONTENT_TYPE;
+use bytes::Bytes;
+use image::{ImageFormat, ImageReader, RgbImage};
+use ofvl_model::camera::Intrinsics;
+use ofvl_model::localize::{Timings, localize};
+use ofvl_model::pose::{ErrorStats, NotLocalizedReason, RansacOptions, Verdict};
+use serde::{Deserialize, Serialize};
+
+use super::catalogue::resolve_scene;
+use super::{ApiError, AppState};
+use crate::models::LoadedScene;
+
+/// Largest image side accepted; larger images are refused before decoding.
+const MAX_IMAGE_SIDE: u32 = 8192;
+
+#[derive(Debug, Default, Deserialize)]
+pub struct IntrinsicsQuery {
+    fx: Option<f64>,
+    fy: Option<f64>,
+    cx: Option<f64>,
+    cy: Option<f64>,
+}
+
+#[derive(Serialize)]
+pub struct TimingsMs {
+    decode: f64,
+    queue: f64,
+    preprocess: f64,
+    network: f64,
+    solver: f64,
+    total: f64,
+}
+
+#[derive(Serialize)]
+pub struct LocalizeResponse {
+    /// `localized` or `not_localized`; only a localized frame carries a pose.
+    status: &'static str,
+    scene_id: String,
+    scene: String,
+    version: i64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    camera_to_world: Option<[[f64; 4]; 4]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    quaternion_wxyz: Option<[f64; 4]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    translation: Option<[f64; 3]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    reason: Option<NotLocalizedReason>,
+    inliers: usize,
+    inlier_ratio: f64,
+    correspondences: usize,
+    reprojection_error_px: Option<ErrorStats>,
+    intrinsics: Intrinsics,
+    timings_ms: TimingsMs,
+}
+
+#[derive(Serialize)]
+pub struct BatchResponse {
+    results: Vec<LocalizeResponse>,
+}
+
+/// One decoded query.
+struct Query1 {
+    image: RgbImage,
+    intrinsics: Intrinsics,
+    decode_ms: f64,
+}
+
+pub async fn localize_one(
+    State(state): State<Arc<AppState>>,
+    Path(id): Path<String>,
+    Query(query): Query<IntrinsicsQuery>,
+    request: Request,
+) -> Result<Json<LocalizeResponse>, ApiError> {
+    let scene = resolve_scene(&state, &id).await?;
+    let content_type = content_type(&request);
+    let query1 = if content_type.starts_with("multipart/form-data") {
+        let mut parts = read_multipart(request, &state).await?;
+        if parts.images.len() != 1 {
+            return Err(ApiError::BadRequest(format!(
+                "expected one `image` part, got {} (use /localize/batch for several)",
+                parts.images.len()
+            )));
+        }
+        let intrinsics = parts.intrinsics_for(0)?;
+        decode(parts.images.remove(0), None, intrinsics)?
+    } else {
+        let format = image_format(&content_type)?;
+        let limit = state.limits.max_body_bytes;
+        let body = Bytes::from_request(request, &state)
+            .await
+            .map_err(|e| ApiError::from_body_rejection(e.status(), e.body_text(), limit))?;
+        decode(body, Some(format), query.intrinsics()?)?
+    };
+    let loaded = state.models.scene(&scene).await?;
+    Ok(Json(run(&state, loaded, query1).await?))
+}
+
+pub async fn localize_batch(
+    State(state): State<Arc<AppState>>,
+    Path(id): Path<String>,
+    request: Request,
+) -> Result<Json<BatchResponse>, ApiError> {
+    let scene = resolve_scene(&state, &id).await?;
+    if !content_type(&request).starts_with("multipart/form-data") {
+        return Err(ApiError::UnsupportedMediaType(content_type(&request)));
+    }
+    let parts = read_multipart(request, &state).await?;
+    if parts.images.is_empty() {
+        return Err(ApiError::BadRequest("no `image` part in the form".into()));
+    }
+    let loaded = state.models.scene(&scene).await?;
+    let mut results = Vec::with_capacity(parts.images.len());
+    for (index, bytes) in parts.images.iter().enumerate() {
+        let query = decode(bytes.clone(), None, parts.intrinsics_for(index)?)
+            .map_err(|e| ApiError::BadRequest(format!("image {index}: {e}")))?;
+        results.push(run(&state, loaded.clone(), query).await?);
+    }
+    Ok(Json(BatchResponse { results }))
+}
+
+/// Runs the network and the solver on the blocking pool, bounded by the localize permits so
+/// queries cannot pile up more compute than the machine has.
+async fn run(
+    state: &AppState,
+    loaded: Arc<LoadedScene>,
+    query: Query1,
+) -> Result<LocalizeResponse, ApiError> {
+    let queued = Instant::now();
+    let _permit = state
+        .localize_permits
+        .acquire()
+        .await
+        .map_err(|_| ApiError::Unavailable("shutting down".into()))?;
+    let queue_ms = queued.elapsed().as_secs_f64() * 1e3;
+    let options = RansacOptions::default();
+    let net = loaded.clone();
+    let (image, intrinsics) = (query.image, query.intrinsics);
+    let localization =
+        tokio::task::spawn_blocking(move || localize(&net.net, &image, &intrinsics, &options))
+            .await
+            .map_err(|e| ApiError::Internal(format!("localization panicked: {e}")))?
+            .map_err(|e| match e {
+                ofvl_model::Error::InvalidInput(message) => ApiError::Unprocessable(message),
+                other => ApiError::Internal(other.to_string()),
+            })?;
+    let estimate = localization.estimate;
+    let pose = estimate.pose;
+    let reason = match estimate.verdict {
+        Verdict::Localized => None,
+        Verdict::NotLocalized { reason } => Some(reason),
+    };
+    let Timings { preprocess, network, solver, total } = localization.timings_ms;
+    Ok(LocalizeResponse {
+        status: if pose.is_some() { "localized" } else { "not_localized" },
+        scene_id: loaded.scene_id.clone(),
+        scene: loaded.name.clone(),
+        version: loaded.version,
+        camera_to_world: pose.map(|p| {
+            let r = p.rotation;
+            let t = p.translation;
+            [
+                [r[0][0], r[0][1], r[0][2], t[0]],
+                [r[1][0], r[1][1], r[1][2], t[1]],
+                [r[2][0], r[2][1], r[2][2], t[2]],
+                [0.0, 0.0, 0.0, 1.0],
+            ]
+        }),
+        quaternion_wxyz: pose.map(|p| p.quaternion_wxyz),
+        translation: pose.map(|p| p.translation),
+        reason,
+        inliers: estimate.inliers,
+        inlier_ratio: estimate.inlier_ratio,
+        correspondences: estimate.correspondences,
+        reprojection_error_px: estimate.reprojection_error_px,
+        intrinsics,
+        timings_ms: TimingsMs {
+            decode: query.decode_ms,
+            queue: queue_ms,
+            preprocess,
+            network,
+            solver,
+            total: query.decode_ms + queue_ms + total,
+        },
+    })
+}
+
+impl IntrinsicsQuery {
+    /// `None` when no value is given; fy defaults to fx, the principal point to the centre.
+    fn intrinsics(&self) -> Result<Option<PartialIntrinsics>, ApiError> {
+        if self.fx.is_none() && self.fy.is_none() && self.cx.is_none() && self.cy.is_none() {
+            return Ok(None);
+        }
+        let fx = self.fx.ok_or_else(|| {
+            ApiError::InvalidIntrinsics("fx is required when any intrinsic is given".into())
+        })?;
+        Ok(Some(PartialIntrinsics { fx, fy: self.fy, cx: self.cx, cy: self.cy }))
+    }
+}
+
+/// Intrinsics as a client may give them: the focal length at least.
+#[derive(Debug, Clone, Copy, Deserialize)]
+struct PartialIntrinsics {
+    fx: f64,
+    fy: Option<f64>,
+    cx: Option<f64>,
+    cy: Option<f64>,
+}
+
+impl PartialIntrinsics {
+    fn complete(self, width: u32, height: u32) -> Intrinsics {
+        Intrinsics {
+            fx: self.fx,
+            fy: self.fy.unwrap_or(self.fx),
+            cx: self.cx.unwrap_or(f64::from(width) / 2.0),
+            cy: self.cy.unwrap_or(f64::from(height) / 2.0),
+        }
+    }
+}
+
+fn content_type(request: &Request) -> String {
+    request
+        .headers()
+        .get(CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_ascii_lowercase()
+}
+
+fn image_format(content_type: &str) -> Result<ImageFormat, ApiError> {
+    match content_type.split(';').next().unwrap_or("").trim() {
+        "image/jpeg" | "image/jpg" => Ok(ImageFormat::Jpeg),
+        "image/png" => Ok(ImageFormat::Png),
+        other => Err(ApiError::UnsupportedMediaType(format!(
+            "{other} (send image/jpeg, image/png or multipart/form-data)"
+        ))),
+    }
+}
+
+/// Decodes an image (format from the content type, or sniffed for multipart parts) under
+/// size limits, and completes the intrinsics for it.
+fn decode(
+    bytes: Bytes,
+    format: Option<ImageFormat>,
+    intrinsics: Option<PartialIntrinsics>,
+) -> Result<Query1, ApiError> {
+    let start = Instant::now();
+    let mut reader = ImageReader::new(Cursor::new(bytes.as_ref()));
+    match format {
+        Some(format) => reader.set_format(format),
+        None => {
+            reader = reader
+                .with_guessed_format()
+                .map_err(|e| ApiError::InvalidImage(format!("unreadable image: {e}")))?;
+            match reader.format() {
+                Some(ImageFormat::Jpeg | ImageFormat::Png) => {}
+                _ => {
+                    return Err(ApiError::InvalidImage("the image is neither JPEG nor PNG".into()));
+                }
+            }
+        }
+    }
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(MAX_IMAGE_SIDE);
+    limits.max_image_height = Some(MAX_IMAGE_SIDE);
+    limits.max_alloc = Some(512 << 20);
+    reader.limits(limits);
+    let image = reader
+        .decode()
+        .map_err(|e| ApiError::InvalidImage(format!("cannot decode the image: {e}")))?
+        .into_rgb8();
+    let (width, height) = image.dimensions();
+    if width < 16 || height < 16 {
+        return Err(ApiError::InvalidImage(format!("image of {width}x{height} is too small")));
+    }
+    let default_focal = 525.0 * f64::from(width) / 640.0;
+    let intrinsics = intrinsics
+        .unwrap_or(PartialIntrinsics { fx: default_focal, fy: None, cx: None, cy: None })
+        .complete(width, height);
+    intrinsics.validate().map_err(|e| ApiError::InvalidIntrinsics(e.to_string()))?;
+    Ok(Query1 { image, intrinsics, decode_ms: start.elapsed().as_secs_f64() * 1e3 })
+}
+
+/// The parts of a localize form.
+struct FormParts {
+    images: Vec<Bytes>,
+    intrinsics: Option<serde_json::Value>,
+}
+
+impl FormParts {
+    /// The intrinsics for image `index`: the one object, or the array's entry.
+    fn intrinsics_for(&self, index: usize) -> Result<Option<PartialIntrinsics>, ApiError> {
+        let value = match &self.intrinsics {
+            None => return Ok(None),
+            Some(serde_json::Value::Array(items)) => {
+                items.get(index).cloned().ok_or_else(|| {
+                    ApiError::InvalidIntrinsics(format!(
+                        "{} intrinsics for {} images",
+                        items.len(),
+                        self.images.len()
+                    ))
+                })?
+            }
+            Some(one) => one.clone(),
+        };
+        serde_json::from_value(value)
+            .map(Some)
+            .map_err(|e| ApiError::InvalidIntrinsics(format!("intrinsics: {e}")))
+    }
+}
+
+async fn read_multipart(request: Request, state: &Arc<AppState>) -> Result<FormParts, ApiError> {
+    let limit = state.limits.max_body_bytes;
+    let mut form = Multipart::from_request(request, state)
+        .await
+        .map_err(|e| ApiError::from_body_rejection(e.status(), e.body_text(), limit))?;
+    let mut parts = FormParts { images: Vec::new(), intrinsics: None };
+    let form_error = |e: axum::extract::multipart::MultipartError| {
+        ApiError::from_body_rejection(e.status(), e.body_text(), limit)
+    };
+    while let Some(field) = form.next_field().await.map_err(form_error)? {
+        let name = field.name().unwrap_or("").to_owned();
+        let bytes = field.bytes().await.map_err(form_error)?;
+        match name.as_str() {
+            "image" => parts.images.push(bytes),
+            "intrinsics" => {
+                parts.intrinsics = Some(serde_json::from_slice(&bytes).map_err(|e| {
+                    ApiError::InvalidIntrinsics(format!("intrinsics part is not JSON: {e}"))
+                })?)
+            }
+            other => return Err(ApiError::BadRequest(format!("unexpected form part {other:?}"))),
+        }
+    }
+    Ok(parts)
+}
