@@ -26,6 +26,7 @@ mod error;
 mod registry;
 
 pub use blob::{BlobId, BlobInfo, BlobStore, StoredBlob};
+pub use catalogue::new_id;
 pub use catalogue::{
     Backend, BaseModel, BaseModelStorage, BlobPin, Catalogue, Evaluation, Job, JobState,
     LedgerEntry, LedgerEvent, NewBaseModel, NewJob, NewScene, NewSceneVersion, Scene, SceneStatus,

@@ -2,4 +2,5 @@
 //! (`src/main.rs`) is its command line; end-to-end tests drive this library in-process.
 
 pub mod http;
+pub mod import;
 pub mod models;

@@ -100,6 +100,13 @@ pub fn scene_blob(net: &MultiSceneNet, scene: usize, dtype: DType) -> Result<Vec
     serialize(&tensors, None, Path::new("<scene blob>"))
 }
 
+/// The number of parameters (tensor elements) a blob holds, read from its header alone.
+pub fn parameter_count(bytes: &[u8], origin: &Path) -> Result<usize, Error> {
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| Error::bad_file(origin, format!("not a safetensors file: {e}")))?;
+    Ok(header.tensors().values().map(|info| info.shape.iter().product::<usize>()).sum())
+}
+
 /// Writes `bytes` to `path` through a temporary file and a rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), Error> {
     use std::io::Write;

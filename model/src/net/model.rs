@@ -141,6 +141,17 @@ impl MultiSceneNet {
         self.forward_head(&f, scene, train)
     }
 
+    /// Every layer's score, by layer name (the catalogue records them with the base model).
+    pub fn scores(&self) -> Result<std::collections::BTreeMap<String, f32>, Error> {
+        let mut scores = std::collections::BTreeMap::new();
+        for slot in self.store.slots() {
+            if let Some(s) = self.store.score(slot)? {
+                scores.insert(slot.name.clone(), s);
+            }
+        }
+        Ok(scores)
+    }
+
     /// Share of scored layers whose score is below lambda (shared by every scene); 1 when
     /// nothing is scored.
     pub fn shared_fraction(&self) -> Result<f64, Error> {

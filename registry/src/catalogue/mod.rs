@@ -158,7 +158,8 @@ pub(crate) fn ms(duration: Duration) -> i64 {
     i64::try_from(duration.as_millis()).unwrap_or(i64::MAX)
 }
 
-fn new_id() -> String {
+/// A fresh id (UUID v7: sortable by creation time).
+pub fn new_id() -> String {
     uuid::Uuid::now_v7().to_string()
 }
 

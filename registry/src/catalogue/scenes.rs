@@ -92,6 +92,10 @@ pub struct SceneVersion {
 /// A scene to create.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct NewScene {
+    /// The id to give the scene; `None` draws a fresh one. The service reserves an id when
+    /// it accepts an upload, so it can answer with it before the scene exists.
+    #[serde(default)]
+    pub id: Option<String>,
     pub name: String,
     pub base_model_id: String,
 }
@@ -199,7 +203,7 @@ impl Catalogue {
         let mut tx = self.begin_write().await?;
         let (scene_id, scene_name, base_model_id, version) = match target {
             Target::New(scene) => {
-                let id = new_id();
+                let id = scene.id.clone().unwrap_or_else(new_id);
                 sqlx::query(
                     "INSERT INTO scenes (id, name, base_model_id, current_version, \
                          latest_version, status, created_at, updated_at) \

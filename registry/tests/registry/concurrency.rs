@@ -56,7 +56,7 @@ catalogue_test!(concurrent_registrations_lose_no_update, |env: Arc<Env>| async m
         .register_base_model("base", json!({}), json!([]), 1000, blob(1000, 4000))
         .await
         .unwrap();
-    let shared = NewScene { name: "shared".into(), base_model_id: base.id.clone() };
+    let shared = NewScene { id: None, name: "shared".into(), base_model_id: base.id.clone() };
     let scene = env.registry.register_scene(&shared, blob(0, 100), 10, &evaluation(0.1)).await;
     let scene_id = scene.unwrap().scene_id;
 
@@ -75,7 +75,8 @@ catalogue_test!(concurrent_registrations_lose_no_update, |env: Arc<Env>| async m
                 versions.push(new.version);
             }
             // Everyone also races for one new name: exactly one may win it.
-            let contested = NewScene { name: "contested".into(), base_model_id: base_id.clone() };
+            let contested =
+                NewScene { id: None, name: "contested".into(), base_model_id: base_id.clone() };
             let won = match registry
                 .register_scene(&contested, blob(5000 + w as u64, 50), 5, &evaluation(0.1))
                 .await
@@ -84,7 +85,7 @@ catalogue_test!(concurrent_registrations_lose_no_update, |env: Arc<Env>| async m
                 Err(Error::Conflict(_)) => false,
                 Err(e) => panic!("{e}"),
             };
-            let own = NewScene { name: format!("own-{w}"), base_model_id: base_id };
+            let own = NewScene { id: None, name: format!("own-{w}"), base_model_id: base_id };
             registry
                 .register_scene(&own, blob(6000 + w as u64, 60), 6, &evaluation(0.1))
                 .await
@@ -168,7 +169,7 @@ catalogue_test!(garbage_collection_races_registrations_safely, |env: Arc<Env>| a
         let registry = registry.clone();
         let base_id = base.id.clone();
         tasks.push(tokio::spawn(async move {
-            let scene = NewScene { name: format!("scene-{w}"), base_model_id: base_id };
+            let scene = NewScene { id: None, name: format!("scene-{w}"), base_model_id: base_id };
             let eval = evaluation(0.1);
             let first =
                 until_not_collected!(registry.register_scene(&scene, blob(w * 100, 300), 1, &eval));

@@ -29,7 +29,7 @@ async fn base_model(registry: &Registry) -> BaseModel {
 }
 
 fn new_scene(name: &str, base: &BaseModel) -> NewScene {
-    NewScene { name: name.into(), base_model_id: base.id.clone() }
+    NewScene { id: None, name: name.into(), base_model_id: base.id.clone() }
 }
 
 /// The ledger's running totals agree with its deltas and with the report's totals.
@@ -142,7 +142,7 @@ catalogue_test!(names_are_unique_and_references_checked, |env: Arc<Env>| async m
         .register_scene(&new_scene("office", &base), blob(2, 100), 10, &evaluation(0.1))
         .await;
     assert!(matches!(again, Err(Error::Conflict(_))), "{again:?}");
-    let orphan = NewScene { name: "lost".into(), base_model_id: "no-such-model".into() };
+    let orphan = NewScene { id: None, name: "lost".into(), base_model_id: "no-such-model".into() };
     let result = registry.register_scene(&orphan, blob(3, 100), 10, &evaluation(0.1)).await;
     assert!(matches!(result, Err(Error::NotFound { .. })), "{result:?}");
     let result =
