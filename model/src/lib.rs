@@ -7,6 +7,7 @@ mod error;
 pub mod localize;
 pub mod model_dir;
 pub mod net;
+pub mod new_scene;
 pub mod pose;
 pub mod synth;
 

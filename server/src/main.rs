@@ -2,6 +2,9 @@
 //!
 //! Every subcommand lives in its own module under `cli/`; this file only parses arguments
 //! and dispatches. Library crates (`ofvl-model`, `ofvl-registry`) do the work.
+//!
+//! Configuration: flags, then `OFVL_*` environment variables, then a TOML file named by
+//! `OFVL_CONFIG` whose keys are the long flag names (`database-url = "postgres://..."`).
 
 use clap::Parser;
 
@@ -13,5 +16,8 @@ mod cli;
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> anyhow::Result<()> {
+    if let Ok(path) = std::env::var("OFVL_CONFIG") {
+        cli::apply_config_file(std::path::Path::new(&path))?;
+    }
     cli::Cli::parse().run()
 }

@@ -4,16 +4,12 @@ use std::ops::ControlFlow;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use ofvl_model::dataset::{AugmentationRanges, Dataset, Split};
 use ofvl_model::model_dir::ModelDir;
-use ofvl_model::net::data::{FrameSource, mean_coordinate};
-use ofvl_model::net::finetune::{FinetuneConfig, add_scene};
-use ofvl_model::net::{SampleSource, SceneInit};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
+use ofvl_model::net::SceneInit;
+use ofvl_model::new_scene::{NewSceneOptions, learn_scene};
 
 /// Fine-tune a new scene's task-specific parameters (w~ of layers whose score is >= lambda,
 /// BN, SE, head) against the frozen shared weights of BASE, and write its blob to
@@ -62,9 +58,6 @@ pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
         Some(name) => name.clone(),
         None => super::folder_name(&args.scene)?,
     };
-    if net.scenes().contains(&name) {
-        bail!("{} already has a scene {name:?}; choose another --name", args.base.display());
-    }
     let init = match args.init.as_deref() {
         Some("fresh") => SceneInit::Fresh { seed: args.seed },
         Some(existing) => SceneInit::FromScene(net.scene_index(existing)?),
@@ -72,49 +65,27 @@ pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
         None => SceneInit::FromScene(0),
     };
 
-    let dataset = Dataset::open(&args.scene, Split::Train)?;
-    let every = args.holdout_every.max(2);
-    let (mut train, mut heldout) = (Vec::new(), Vec::new());
-    for (i, frame) in dataset.frames.into_iter().enumerate() {
-        if i % every == every - 1 { heldout.push(frame) } else { train.push(frame) }
-    }
-    let size = (net.config().input_width, net.config().input_height);
-    let heldout = FrameSource::new(heldout, size, None, &device)?;
-    let heldout: Vec<_> =
-        (0..heldout.frames().len()).map(|i| heldout.sample_at(i)).collect::<Result<_, _>>()?;
-    let mut source = FrameSource::new(train, size, Some(AugmentationRanges::default()), &device)?;
-    let centre = mean_coordinate(&mut source, 16, &mut ChaCha8Rng::seed_from_u64(args.seed))?;
-
-    let config = FinetuneConfig {
+    let options = NewSceneOptions {
         max_steps: args.steps,
         max_time: args.minutes.map(|m| Duration::from_secs_f64(m * 60.0)),
         batch_size: args.batch,
         lr: args.lr,
-        eval_every: args.eval_every,
         seed: args.seed,
-        ..FinetuneConfig::default()
+        holdout_every: args.holdout_every,
+        eval_every: args.eval_every,
     };
     let bar = ProgressBar::new(args.steps as u64);
     bar.set_style(ProgressStyle::with_template(
         "{elapsed_precise} [{bar:30}] {pos}/{len} eta {eta} {msg}",
     )?);
     let mut heldout_error = None;
-    let report = add_scene(
-        &mut net,
-        &name,
-        init,
-        centre,
-        &mut source as &mut dyn SampleSource,
-        &heldout,
-        &config,
-        |progress| {
-            bar.set_position(progress.step as u64);
-            heldout_error = progress.heldout_error.or(heldout_error);
-            let held = heldout_error.map_or("-".to_owned(), |e| format!("{e:.3}"));
-            bar.set_message(format!("cell error {:.3} m, held-out {held} m", progress.mean_error));
-            ControlFlow::Continue(())
-        },
-    )?;
+    let report = learn_scene(&mut net, &name, init, &args.scene, &options, |progress| {
+        bar.set_position(progress.step as u64);
+        heldout_error = progress.heldout_error.or(heldout_error);
+        let held = heldout_error.map_or("-".to_owned(), |e| format!("{e:.3}"));
+        bar.set_message(format!("cell error {:.3} m, held-out {held} m", progress.mean_error));
+        ControlFlow::Continue(())
+    })?;
     bar.finish_and_clear();
     dir.save_scene(&net, report.scene, &args.scene)?;
     println!(

@@ -5,10 +5,10 @@ use std::path::PathBuf;
 use anyhow::Context;
 use candle_core::{DType, Device};
 use indicatif::{ProgressBar, ProgressStyle};
-use ofvl_model::dataset::{Dataset, Split};
 use ofvl_model::localize::evaluate;
 use ofvl_model::model_dir::ModelDir;
 use ofvl_model::net::InferenceNet;
+use ofvl_model::new_scene::test_frames;
 use ofvl_model::pose::RansacOptions;
 use ofvl_model::pose::metrics::Threshold;
 
@@ -50,11 +50,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     };
     let scene = net.scene_index(&name)?;
     let net = InferenceNet::new(&net, scene, DType::F32)?;
-    let mut frames = Dataset::open(&args.scene, Split::Test)?.frames;
-    if let Some(max) = args.max_frames.filter(|&m| m > 0 && m < frames.len()) {
-        let stride = frames.len() as f64 / max as f64;
-        frames = (0..max).map(|i| frames[(i as f64 * stride) as usize].clone()).collect();
-    }
+    let frames = test_frames(&args.scene, args.max_frames)?;
     let bar = ProgressBar::new(frames.len() as u64);
     bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")?);
     let mut localized = 0;

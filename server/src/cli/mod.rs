@@ -7,11 +7,13 @@ use clap::{Parser, Subcommand};
 use ofvl_model::dataset::Dataset;
 
 mod add_scene;
+mod backends;
 mod eval;
 mod serve;
 mod solve_pose;
 mod synth;
 mod train_base;
+mod worker;
 
 /// Visual localization across many scenes with one shared network (OFVL-MS).
 #[derive(Parser)]
@@ -25,6 +27,8 @@ pub struct Cli {
 enum Command {
     /// Run the HTTP localization service.
     Serve(serve::ServeArgs),
+    /// Run fine-tune jobs from the shared catalogue (no HTTP).
+    Worker(worker::WorkerArgs),
     /// Render synthetic indoor RGB-D scenes in the 7-Scenes layout.
     Synth(synth::SynthArgs),
     /// Solve camera poses from 2D-3D correspondences in a JSON file; prints JSON.
@@ -41,6 +45,7 @@ impl Cli {
     pub fn run(self) -> anyhow::Result<()> {
         match self.command {
             Command::Serve(args) => serve::run(&args),
+            Command::Worker(args) => worker::run(&args),
             Command::Synth(args) => synth::run(&args),
             Command::SolvePose(args) => solve_pose::run(&args),
             Command::TrainBase(args) => train_base::run(&args),
@@ -88,4 +93,29 @@ fn scene_folders(paths: &[PathBuf]) -> anyhow::Result<Vec<(String, PathBuf)>> {
         anyhow::bail!("two scene folders share a name: {names:?}");
     }
     Ok(scenes)
+}
+
+/// Reads a TOML file of `flag-name = value` pairs into `OFVL_FLAG_NAME` variables that are
+/// not set yet, so flags and the environment keep precedence over the file.
+pub fn apply_config_file(path: &Path) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+    let table: toml::Table =
+        text.parse().with_context(|| format!("{}: not a TOML table", path.display()))?;
+    for (key, value) in table {
+        let name = format!("OFVL_{}", key.replace('-', "_").to_ascii_uppercase());
+        let value = match value {
+            toml::Value::String(s) => s,
+            toml::Value::Array(items) => items
+                .iter()
+                .map(|v| v.as_str().map_or_else(|| v.to_string(), str::to_owned))
+                .collect::<Vec<_>>()
+                .join(","),
+            other => other.to_string(),
+        };
+        if std::env::var_os(&name).is_none() {
+            // SAFETY: called from `main` before any other thread exists.
+            unsafe { std::env::set_var(&name, value) };
+        }
+    }
+    Ok(())
 }

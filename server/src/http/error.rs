@@ -28,6 +28,10 @@ pub enum ApiError {
     InvalidImage(String),
     #[error("{0}")]
     InvalidIntrinsics(String),
+    #[error("{0}")]
+    InvalidArchive(String),
+    #[error("{0}")]
+    ArchiveTooLarge(String),
     #[error("not ready: {0}")]
     Unavailable(String),
     #[error("internal error: {0}")]
@@ -49,6 +53,8 @@ impl ApiError {
             }
             ApiError::InvalidImage(_) => (StatusCode::BAD_REQUEST, "invalid_image"),
             ApiError::InvalidIntrinsics(_) => (StatusCode::BAD_REQUEST, "invalid_intrinsics"),
+            ApiError::InvalidArchive(_) => (StatusCode::BAD_REQUEST, "invalid_archive"),
+            ApiError::ArchiveTooLarge(_) => (StatusCode::PAYLOAD_TOO_LARGE, "archive_too_large"),
             ApiError::Unprocessable(_) => (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
             ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "unavailable"),
             ApiError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),

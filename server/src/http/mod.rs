@@ -8,6 +8,8 @@ mod catalogue;
 mod error;
 mod health;
 mod localize;
+mod scenes;
+mod upload;
 mod metrics;
 
 use std::sync::Arc;
@@ -23,6 +25,7 @@ use tower_http::timeout::TimeoutLayer;
 
 pub use error::ApiError;
 pub use metrics::Metrics;
+pub use scenes::SceneIntake;
 
 /// Who may do what without a token.
 #[derive(Debug, Clone, Default)]
@@ -53,6 +56,7 @@ pub struct AppState {
     pub metrics: Metrics,
     pub registry: ofvl_registry::Registry,
     pub models: crate::models::ModelCache,
+    pub intake: SceneIntake,
     /// Bounds the localizations computing at once to the cores there are.
     pub localize_permits: tokio::sync::Semaphore,
 }
@@ -63,7 +67,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/healthz", get(health::healthz))
         .route("/readyz", get(health::readyz))
         .route("/metrics", get(health::metrics))
-        .route("/v1/scenes", get(catalogue::list_scenes))
+        .route("/v1/scenes", get(catalogue::list_scenes).post(scenes::create_scene))
         .route("/v1/scenes/{id}", get(catalogue::get_scene).delete(catalogue::delete_scene))
         .route("/v1/scenes/{id}/rollback", post(catalogue::rollback_scene))
         .route("/v1/scenes/{id}/localize", post(localize::localize_one))
