@@ -23,9 +23,10 @@ impl BackendArgs {
     pub async fn open(&self) -> anyhow::Result<Registry> {
         std::fs::create_dir_all(&self.data)
             .with_context(|| format!("creating data folder {}", self.data.display()))?;
-        let database_url = self.database_url.clone().unwrap_or_else(|| {
-            format!("sqlite://{}", self.data.join("catalogue.db").display())
-        });
+        let database_url = self
+            .database_url
+            .clone()
+            .unwrap_or_else(|| format!("sqlite://{}", self.data.join("catalogue.db").display()));
         let blob_url =
             self.blob_url.clone().unwrap_or_else(|| self.data.join("blobs").display().to_string());
         Registry::open(&database_url, &blob_url)
@@ -37,8 +38,7 @@ impl BackendArgs {
 pub fn init_logging() {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| "info".into()),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
         )
         .init();
 }

@@ -20,7 +20,8 @@ pub fn run(args: &WorkerArgs) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Runtime::new()?;
     runtime.block_on(async {
         let registry = args.backends.open().await?;
-        let id = args.id.clone().unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
+        let id =
+            args.id.clone().unwrap_or_else(|| format!("{}-{}", hostname(), std::process::id()));
         let (stop, stopped) = tokio::sync::watch::channel(false);
         let worker = Worker::new(registry, id, WorkerSettings::default());
         let run = tokio::spawn(async move { worker.run(stopped).await });

@@ -8,9 +8,9 @@ mod catalogue;
 mod error;
 mod health;
 mod localize;
+mod metrics;
 mod scenes;
 mod upload;
-mod metrics;
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
