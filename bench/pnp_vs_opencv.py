@@ -10,7 +10,14 @@ Success = camera centre within 5 cm and rotation within 5 deg. A frame the solve
 not localized (or OpenCV reports as failed) is a failure with infinite error, so medians are
 over all frames. "Wrong" counts frames that came back with a pose outside 5 cm / 5 deg.
 Our time is the solver's own per-set time from its JSON (no process start, no parsing);
-OpenCV's is measured around solvePnPRansac + solvePnPRefineLM.
+OpenCV's is measured around solvePnPRansac + solvePnPRefineLM on its inliers.
+
+OpenCV runs in two forms, both with confidence 0.999, the same iteration cap as ours
+(100000) and the same 6 px threshold as our default: the classic RANSAC with SOLVEPNP_P3P
+(the fastest and most accurate of P3P/AP3P/SQPNP/EPNP at 2, 3, 4 and 6 px on these sets),
+and USAC (UsacParams defaults otherwise: MSAC score, inner local optimisation), which is
+much faster at high outlier ratios. OpenCV runs single-threaded (it does not parallelise
+solvePnPRansac; USAC's parallel mode was slower here); ours uses rayon's default pool.
 
 Uncertainties mimic a network's: log-normal, lower on average for inliers but overlapping.
 Our solver runs twice: ordered by them (PROSAC-style) and ignoring them (uniform sampling).
@@ -120,17 +127,25 @@ def ofvl_outcomes(reports, sets):
     return outcomes
 
 
-def run_opencv(s, args):
+def run_opencv(s, args, usac):
     obj = np.ascontiguousarray(s["points"], dtype=np.float64)
     img = np.ascontiguousarray(s["pixels"], dtype=np.float64)
+    if usac:
+        params = cv2.UsacParams()
+        params.confidence = 0.999
+        params.maxIterations = args.opencv_iterations
+        params.threshold = args.opencv_threshold
     start = time.perf_counter()
-    ok, rvec, tvec, inliers = cv2.solvePnPRansac(
-        obj, img, K, None,
-        iterationsCount=args.opencv_iterations,
-        reprojectionError=args.opencv_threshold,
-        confidence=0.999,
-        flags=cv2.SOLVEPNP_AP3P,
-    )
+    if usac:
+        ok, _, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K.copy(), None, params=params)
+    else:
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+            obj, img, K, None,
+            iterationsCount=args.opencv_iterations,
+            reprojectionError=args.opencv_threshold,
+            confidence=0.999,
+            flags=cv2.SOLVEPNP_P3P,
+        )
     if ok and inliers is not None and len(inliers) >= 4:
         idx = inliers[:, 0]
         rvec, tvec = cv2.solvePnPRefineLM(obj[idx], img[idx], K, None, rvec, tvec)
@@ -164,8 +179,8 @@ def main():
     parser.add_argument("--sizes", type=int, nargs="+", default=[1200, 4800])
     parser.add_argument("--outliers", type=float, nargs="+", default=[0.0, 0.3, 0.6, 0.8, 0.9])
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--opencv-iterations", type=int, default=20000)
-    parser.add_argument("--opencv-threshold", type=float, default=3.0)
+    parser.add_argument("--opencv-iterations", type=int, default=100000)
+    parser.add_argument("--opencv-threshold", type=float, default=6.0)
     parser.add_argument("--workdir", default=None, help="keep the JSON files here")
     args = parser.parse_args()
     cv2.setNumThreads(1)
@@ -181,18 +196,20 @@ def main():
             write_file(path, cell)
             ours = ofvl_outcomes(run_ofvl(args.ofvl, path, False), cell)
             uniform = ofvl_outcomes(run_ofvl(args.ofvl, path, True), cell)
-            opencv = [run_opencv(s, args) for _, s in cell]
-            rows.append((n, ratio, summarize(ours), summarize(uniform), summarize(opencv)))
+            classic = [run_opencv(s, args, usac=False) for _, s in cell]
+            usac = [run_opencv(s, args, usac=True) for _, s in cell]
+            rows.append((n, ratio, summarize(ours), summarize(uniform), summarize(classic), summarize(usac)))
             print(f"done n={n} outliers={ratio:.0%}", file=sys.stderr)
 
     print(f"{args.sets} sets per row; success = within {SUCCESS_T_M * 100:.0f} cm / {SUCCESS_R_DEG:.0f} deg; "
-          f"medians over all sets (failures count as infinite); OpenCV: AP3P, "
-          f"{args.opencv_iterations} iterations max, confidence 0.999, {args.opencv_threshold} px, then RefineLM.")
+          f"medians over all sets (failures count as infinite); OpenCV: {args.opencv_iterations} iterations max, "
+          f"confidence 0.999, {args.opencv_threshold} px, then RefineLM; ofvl: default options.")
     print()
     print("| points | outliers | solver | success | wrong poses | median rot (deg) | median t (cm) | median time (ms) |")
     print("|---:|---:|---|---:|---:|---:|---:|---:|")
     for n, ratio, *summaries in rows:
-        for name, (success, wrong, r, t, ms) in zip(["ofvl (uncertainty order)", "ofvl (uniform)", "OpenCV"], summaries):
+        names = ["ofvl (uncertainty order)", "ofvl (uniform)", "OpenCV P3P RANSAC", "OpenCV USAC"]
+        for name, (success, wrong, r, t, ms) in zip(names, summaries):
             print(f"| {n} | {ratio:.0%} | {name} | {success:.0%} | {wrong} | {fmt_err(r, 1, 3)} | {fmt_err(t, 100, 2)} | {ms:.2f} |")
 
 

@@ -54,7 +54,9 @@ impl Prepared {
             return Err(invalid(format!("{n} correspondences but {} uncertainties", u.len())));
         }
         if n < 4 {
-            return Err(invalid(format!("{n} correspondences; P3P with a check point needs 4")));
+            return Err(invalid(format!(
+                "{n} correspondences; P3P needs 3 and a fourth to choose among its solutions"
+            )));
         }
         if n > u32::MAX as usize {
             return Err(invalid(format!("{n} correspondences is more than the solver indexes")));
@@ -84,16 +86,36 @@ impl Prepared {
             fx,
             fy,
         };
-        let order = input.uncertainties.filter(|_| use_uncertainties).map(|sigma| {
-            // The bits of a non-negative float sort like the float (+ 0.0 turns -0 into +0);
-            // the index breaks ties, so the order is unique.
-            let mut keyed: Vec<(u64, u32)> =
-                sigma.iter().zip(0..).map(|(s, i)| ((s + 0.0).to_bits(), i)).collect();
-            keyed.sort_unstable();
-            keyed.into_iter().map(|(_, i)| i).collect()
-        });
+        let order = input.uncertainties.filter(|_| use_uncertainties).map(order_by_uncertainty);
         Ok(Prepared { points, order })
     }
+}
+
+/// Indices by increasing uncertainty, ties in index order. A stable radix sort on the bits of
+/// the value as f32 (which sort like the value for non-negative floats; `+ 0.0` turns -0 into
+/// +0): the order only steers sampling, so f32 precision is plenty, and it is several times
+/// faster than a comparison sort of a few thousand keys.
+fn order_by_uncertainty(sigma: &[f64]) -> Vec<u32> {
+    let keys: Vec<u32> = sigma.iter().map(|s| (*s as f32 + 0.0).to_bits()).collect();
+    let mut order: Vec<u32> = (0..sigma.len() as u32).collect();
+    let mut scratch = vec![0u32; order.len()];
+    for shift in [0, 8, 16, 24] {
+        let digit = |i: u32| ((keys[i as usize] >> shift) & 0xff) as usize;
+        let mut starts = [0usize; 257];
+        for &i in &order {
+            starts[digit(i) + 1] += 1;
+        }
+        for d in 0..256 {
+            starts[d + 1] += starts[d];
+        }
+        for &i in &order {
+            let slot = &mut starts[digit(i)];
+            scratch[*slot] = i;
+            *slot += 1;
+        }
+        std::mem::swap(&mut order, &mut scratch);
+    }
+    order
 }
 
 fn invalid(message: String) -> Error {
@@ -181,16 +203,28 @@ impl Points {
     /// MSAC score: the sum of squared errors truncated at `tau2` (lower is better), and the
     /// number of inliers.
     pub fn msac(&self, pose: &WorldToCamera, tau2: f64) -> (f64, usize) {
-        vectorised::run(|| {
-            let mut cost = [0.0; LANES];
-            let mut inliers = [0usize; LANES];
-            self.for_each_block(pose, |l, e2, in_front| {
-                let inlier = in_front && e2 < tau2;
-                cost[l] += if inlier { e2 } else { tau2 };
-                inliers[l] += inlier as usize;
-            });
-            (cost.iter().sum(), inliers.iter().sum())
-        })
+        if vectorised::available() {
+            // SAFETY: the CPU has the features `msac_avx2` is compiled for.
+            return unsafe { self.msac_avx2(pose, tau2) };
+        }
+        self.msac_portable(pose, tau2)
+    }
+
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2,fma"))]
+    fn msac_avx2(&self, pose: &WorldToCamera, tau2: f64) -> (f64, usize) {
+        self.msac_portable(pose, tau2)
+    }
+
+    #[inline(always)]
+    fn msac_portable(&self, pose: &WorldToCamera, tau2: f64) -> (f64, usize) {
+        let mut cost = [0.0; LANES];
+        let mut inliers = [0usize; LANES];
+        self.for_each_block(pose, |l, e2, in_front| {
+            let inlier = in_front && e2 < tau2;
+            cost[l] += if inlier { e2 } else { tau2 };
+            inliers[l] += inlier as usize;
+        });
+        (cost.iter().sum(), inliers.iter().sum())
     }
 
     /// Number of inliers (for quick pre-tests on small subsets).
@@ -203,13 +237,11 @@ impl Points {
     /// Squared reprojection errors in pixels of all correspondences; infinite behind the
     /// camera.
     pub fn squared_errors(&self, pose: &WorldToCamera) -> Vec<f64> {
-        vectorised::run(|| {
-            let mut errors = Vec::with_capacity(self.len());
-            self.for_each_block(pose, |_, e2, in_front| {
-                errors.push(if in_front { e2 } else { f64::INFINITY })
-            });
-            errors
-        })
+        let mut errors = Vec::with_capacity(self.len());
+        self.for_each_block(pose, |_, e2, in_front| {
+            errors.push(if in_front { e2 } else { f64::INFINITY })
+        });
+        errors
     }
 
     /// Indices whose squared error is below `tau2`.

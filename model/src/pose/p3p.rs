@@ -7,7 +7,7 @@
 //! through the origin. Each plane cuts one more quadric in at most two lines, which gives at
 //! most four solutions. Roots and depths are polished with Newton steps.
 
-use nalgebra::{Matrix2x3, Matrix3, Vector2, Vector3};
+use nalgebra::{Matrix3, Vector2, Vector3};
 
 use super::WorldToCamera;
 
@@ -34,6 +34,12 @@ impl P3pSolutions {
 /// Solves P3P for unit bearing vectors `bearings` (camera frame) looking at world points
 /// `points`. Returns every real, positive-depth solution (none for degenerate input).
 pub fn lambda_twist(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) -> P3pSolutions {
+    solve(bearings, points)
+}
+
+/// [`lambda_twist`], inlined into RANSAC's vectorised hypothesis loop.
+#[inline(always)]
+pub(crate) fn solve(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) -> P3pSolutions {
     let mut solutions = P3pSolutions::default();
     let [y1, y2, y3] = bearings;
     let [x1, x2, x3] = points;
@@ -73,9 +79,8 @@ pub fn lambda_twist(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) ->
     let sum_of_distances = a12 + a13 + a23;
     for normal in [v1 - v2 * s, v1 + v2 * s] {
         let Some((p, q)) = plane_basis(&normal) else { continue };
-        let basis = Matrix2x3::from_rows(&[p.transpose(), q.transpose()]);
-        let h = basis * cut * basis.transpose();
-        for direction in plane_lines(h[(0, 0)], h[(0, 1)], h[(1, 1)]) {
+        let (cut_p, cut_q) = (cut * p, cut * q);
+        for direction in plane_lines(p.dot(&cut_p), p.dot(&cut_q), q.dot(&cut_q)) {
             let dir = p * direction.x + q * direction.y;
             // The sum of the three quadrics is positive definite for distinct bearings, so it
             // fixes the scale without a division by a vanishing form.
@@ -108,11 +113,13 @@ pub fn lambda_twist(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) ->
 /// A member of the pencil `D1 + g D2` (up to scale) with zero determinant. The determinant is
 /// a cubic in `g`; when its leading coefficient is the smaller end the reversed cubic in
 /// `1/g` is solved instead, so the root stays finite.
+#[inline(always)]
 fn singular_pencil_member(d1: &Matrix3<f64>, d2: &Matrix3<f64>) -> Option<Matrix3<f64>> {
     // det(A + gB) = det A + g tr(adj(A) B) + g^2 tr(adj(B) A) + g^3 det B for 3x3 matrices.
     let c0 = d1.determinant();
-    let c1 = (adjugate(d1) * d2).trace();
-    let c2 = (adjugate(d2) * d1).trace();
+    // tr(adj(A) B) for symmetric A, B is the element-wise product's sum.
+    let c1 = adjugate(d1).component_mul(d2).sum();
+    let c2 = adjugate(d2).component_mul(d1).sum();
     let c3 = d2.determinant();
     let member = if c3.abs() >= c0.abs() {
         if c3 == 0.0 {
@@ -128,6 +135,7 @@ fn singular_pencil_member(d1: &Matrix3<f64>, d2: &Matrix3<f64>) -> Option<Matrix
 }
 
 /// Adjugate (transposed cofactor matrix) of a 3x3 matrix.
+#[inline(always)]
 fn adjugate(m: &Matrix3<f64>) -> Matrix3<f64> {
     let c = |r0: usize, r1: usize, c0: usize, c1: usize| {
         m[(r0, c0)] * m[(r1, c1)] - m[(r0, c1)] * m[(r1, c0)]
@@ -147,7 +155,8 @@ fn adjugate(m: &Matrix3<f64>) -> Matrix3<f64> {
 
 /// One real root of `x^3 + b x^2 + c x + d`, started where Newton's method converges
 /// monotonically (outside the stationary points) and polished to machine precision.
-pub(crate) fn cubic_real_root(b: f64, c: f64, d: f64) -> f64 {
+#[inline(always)]
+fn cubic_real_root(b: f64, c: f64, d: f64) -> f64 {
     let f = |x: f64| ((x + b) * x + c) * x + d;
     let df = |x: f64| (3.0 * x + 2.0 * b) * x + c;
     let spread = b * b - 3.0 * c;
@@ -166,14 +175,14 @@ pub(crate) fn cubic_real_root(b: f64, c: f64, d: f64) -> f64 {
         let inflection = -b / 3.0;
         if df(inflection).abs() < 1e-4 { inflection + 1.0 } else { inflection }
     };
-    for _ in 0..50 {
+    for _ in 0..20 {
         let slope = df(x);
         if slope == 0.0 {
             break;
         }
         let step = f(x) / slope;
         x -= step;
-        if step.abs() <= 1e-15 * x.abs().max(1.0) {
+        if step.abs() <= 1e-13 * x.abs().max(1.0) {
             break;
         }
     }
@@ -182,6 +191,7 @@ pub(crate) fn cubic_real_root(b: f64, c: f64, d: f64) -> f64 {
 
 /// The two nonzero eigenpairs of a symmetric 3x3 matrix known to be singular, larger
 /// magnitude first.
+#[inline(always)]
 fn nonzero_eigenpairs(m: &Matrix3<f64>) -> Option<(f64, Vector3<f64>, f64, Vector3<f64>)> {
     // Characteristic polynomial with the zero root removed: e^2 - tr e + (sum of 2x2 minors).
     let trace = m.trace();
@@ -201,16 +211,25 @@ fn nonzero_eigenpairs(m: &Matrix3<f64>) -> Option<(f64, Vector3<f64>, f64, Vecto
 
 /// Unit vector spanning the null space of a rank-2 3x3 matrix: the largest cross product of
 /// two of its rows.
+#[inline(always)]
 fn null_vector(m: &Matrix3<f64>) -> Option<Vector3<f64>> {
-    let rows = [m.row(0).transpose(), m.row(1).transpose(), m.row(2).transpose()];
-    [rows[0].cross(&rows[1]), rows[0].cross(&rows[2]), rows[1].cross(&rows[2])]
-        .into_iter()
-        .max_by(|a, b| a.norm_squared().total_cmp(&b.norm_squared()))
-        .and_then(|v| v.try_normalize(0.0))
+    let row = |r: usize| Vector3::new(m[(r, 0)], m[(r, 1)], m[(r, 2)]);
+    let (r0, r1, r2) = (row(0), row(1), row(2));
+    let (a, b, c) = (r0.cross(&r1), r0.cross(&r2), r1.cross(&r2));
+    let (na, nb, nc) = (a.norm_squared(), b.norm_squared(), c.norm_squared());
+    let (v, norm2) = if na >= nb && na >= nc {
+        (a, na)
+    } else if nb >= nc {
+        (b, nb)
+    } else {
+        (c, nc)
+    };
+    (norm2 > 0.0 && norm2.is_finite()).then(|| v / norm2.sqrt())
 }
 
 /// Real roots of `x^2 + b x + c`, computed without cancellation; a negative discriminant
 /// within rounding is treated as a double root.
+#[inline(always)]
 fn quadratic_roots(b: f64, c: f64) -> Option<(f64, f64)> {
     let discriminant = b * b - 4.0 * c;
     if discriminant < -1e-12 * (b * b).max(c.abs()) || !discriminant.is_finite() {
@@ -224,6 +243,7 @@ fn quadratic_roots(b: f64, c: f64) -> Option<(f64, f64)> {
 }
 
 /// Two unit vectors completing `normal` to an orthonormal basis.
+#[inline(always)]
 fn plane_basis(normal: &Vector3<f64>) -> Option<(Vector3<f64>, Vector3<f64>)> {
     let n = normal.try_normalize(0.0)?;
     let axis = if n.x.abs() < 0.6 { Vector3::x() } else { Vector3::y() };
@@ -233,6 +253,7 @@ fn plane_basis(normal: &Vector3<f64>) -> Option<(Vector3<f64>, Vector3<f64>)> {
 
 /// The (at most two) lines through the origin where `h11 a^2 + 2 h12 a b + h22 b^2 = 0`,
 /// as direction vectors `(a, b)`.
+#[inline(always)]
 fn plane_lines(h11: f64, h12: f64, h22: f64) -> impl Iterator<Item = Vector2<f64>> {
     let discriminant = h12 * h12 - h11 * h22;
     let roots = if discriminant < 0.0 || (h11 == 0.0 && h22 == 0.0) {
@@ -253,29 +274,31 @@ fn plane_lines(h11: f64, h12: f64, h22: f64) -> impl Iterator<Item = Vector2<f64
 
 /// Newton steps on the three distance equations, which remove the rounding error that the
 /// eigen-decomposition leaves in the depths.
+#[inline(always)]
 fn refine_depths(depths: &mut Vector3<f64>, a: [f64; 3], b: [f64; 3]) {
-    for _ in 0..5 {
+    for _ in 0..4 {
         let [l1, l2, l3] = [depths.x, depths.y, depths.z];
-        let residual = Vector3::new(
+        let r = [
             l1 * l1 + l2 * l2 + b[0] * l1 * l2 - a[0],
             l1 * l1 + l3 * l3 + b[1] * l1 * l3 - a[1],
             l2 * l2 + l3 * l3 + b[2] * l2 * l3 - a[2],
-        );
-        if residual.abs().sum() < 1e-14 * (a[0] + a[1] + a[2]) {
+        ];
+        if r[0].abs() + r[1].abs() + r[2].abs() < 1e-13 * (a[0] + a[1] + a[2]) {
             return;
         }
-        let jacobian = Matrix3::new(
-            2.0 * l1 + b[0] * l2,
-            2.0 * l2 + b[0] * l1,
-            0.0,
-            2.0 * l1 + b[1] * l3,
-            0.0,
-            2.0 * l3 + b[1] * l1,
-            0.0,
-            2.0 * l2 + b[2] * l3,
-            2.0 * l3 + b[2] * l2,
+        // The Jacobian [[j11 j12 0] [j21 0 j23] [0 j32 j33]], solved by Cramer's rule.
+        let (j11, j12) = (2.0 * l1 + b[0] * l2, 2.0 * l2 + b[0] * l1);
+        let (j21, j23) = (2.0 * l1 + b[1] * l3, 2.0 * l3 + b[1] * l1);
+        let (j32, j33) = (2.0 * l2 + b[2] * l3, 2.0 * l3 + b[2] * l2);
+        let det = -j11 * j23 * j32 - j12 * j21 * j33;
+        if !(det.abs() > 1e-300) {
+            return;
+        }
+        let step = Vector3::new(
+            (-r[0] * j23 * j32 - j12 * (r[1] * j33 - j23 * r[2])) / det,
+            (j11 * (r[1] * j33 - j23 * r[2]) - r[0] * j21 * j33) / det,
+            (j11 * (-j32 * r[1]) - j12 * (j21 * r[2]) + r[0] * j21 * j32) / det,
         );
-        let Some(step) = jacobian.lu().solve(&residual) else { return };
         if !step.iter().all(|v| v.is_finite()) {
             return;
         }

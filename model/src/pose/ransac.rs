@@ -1,21 +1,29 @@
-//! Hypothesise-and-verify: P3P on random samples of four, scored by MSAC.
+//! Hypothesise-and-verify: P3P on random samples of three, scored by MSAC.
 //!
 //! Hypotheses are drawn in batches that run in parallel. Hypothesis `i` uses its own random
 //! stream (seed, i) and every decision inside a batch depends only on the state at the start
-//! of the batch, so the result is the same on any number of threads. Most hypotheses are
-//! dropped after a few hundred nanoseconds: by the sample's fourth point, then by a probe of
-//! about a hundred correspondences, before the full score is computed.
+//! of the batch, so the result is the same on any number of threads.
+//!
+//! Each P3P solution is first checked on a probe of about a hundred fixed random
+//! correspondences, which also picks among the (up to four) solutions; only a solution with
+//! enough probe inliers gets the full score. Checking one extra "fourth point" instead (as
+//! DSAC* does) would reject a correct solution whenever that point is an outlier, so at
+//! inlier ratio w it needs 1/w times more samples: ten times more at 90 % outliers.
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use super::input::{Points, Prepared};
 use super::options::RansacOptions;
-use super::{WorldToCamera, p3p, refine};
+use super::{WorldToCamera, p3p, refine, vectorised};
 
 /// Correspondences in the pre-test that every surviving hypothesis must pass.
 const PROBE_SIZE: usize = 96;
+/// Probe inliers a solution needs before any hypothesis has been scored: a wrong pose
+/// rarely explains two random correspondences, a right one at 10 % inliers fails this once
+/// in two thousand times.
+const MIN_PROBE_INLIERS: usize = 2;
+/// Correspondences in a minimal sample.
+const SAMPLE: usize = 3;
 /// Batch sizes double from the first to the last, so easy frames stop after few hypotheses
 /// while hard ones amortise the parallel dispatch.
 const FIRST_BATCH: usize = 8;
@@ -65,8 +73,11 @@ pub(crate) fn ransac(data: &Prepared, options: &RansacOptions) -> RansacOutcome 
             break;
         }
         let end = (drawn + batch).min(options.max_iterations);
-        let probe_min = best.map_or(0, |b| probe_threshold(b.inliers as f64 / n as f64));
-        let generate = |i| hypothesis(points, &probe, &sampler, options.seed, i, tau2, probe_min);
+        let probe_min = best
+            .map_or(0, |b| probe_threshold(b.inliers as f64 / n as f64))
+            .max(MIN_PROBE_INLIERS);
+        let context = Context { points, probe: &probe, sampler: &sampler, seed: options.seed, tau2, probe_min };
+        let generate = |i| context.hypothesis(i);
         let found =
             (drawn..end).into_par_iter().with_min_len(4).filter_map(generate).reduce_with(better);
         batch = (batch * 2).min(LAST_BATCH);
@@ -91,31 +102,63 @@ pub(crate) fn ransac(data: &Prepared, options: &RansacOptions) -> RansacOutcome 
     RansacOutcome { best, iterations: drawn }
 }
 
-/// One hypothesis from sample `index`, or `None` when it fails a pre-test.
-fn hypothesis(
-    points: &Points,
-    probe: &Points,
-    sampler: &Sampler<'_>,
+/// What every hypothesis of a batch reads.
+struct Context<'a> {
+    points: &'a Points,
+    probe: &'a Points,
+    sampler: &'a Sampler<'a>,
     seed: u64,
-    index: usize,
     tau2: f64,
     probe_min: usize,
-) -> Option<Hypothesis> {
-    let sample = sampler.draw(seed, index);
-    let bearings = [0, 1, 2].map(|k| points.bearing(sample[k]));
-    let world = [0, 1, 2].map(|k| points.world(sample[k]));
-    let solutions = p3p::lambda_twist(&bearings, &world);
-    // The fourth point picks the solution and must itself agree (as in DSAC*).
-    let (pose, check_error) = solutions
-        .as_slice()
-        .iter()
-        .map(|pose| (*pose, points.squared_error(sample[3], pose)))
-        .min_by(|a, b| a.1.total_cmp(&b.1))?;
-    if !(check_error < tau2) || probe.count_inliers(&pose, tau2) < probe_min {
-        return None;
+}
+
+impl Context<'_> {
+    /// One hypothesis from sample `index`, or `None` when it fails a pre-test.
+    fn hypothesis(&self, index: usize) -> Option<Hypothesis> {
+        if vectorised::available() {
+            // SAFETY: the CPU has the features `hypothesis_avx2` is compiled for.
+            return unsafe { self.hypothesis_avx2(index) };
+        }
+        self.hypothesis_portable(index)
     }
-    let (cost, inliers) = points.msac(&pose, tau2);
-    Some(Hypothesis { pose, cost, inliers, index })
+
+    #[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2,fma"))]
+    fn hypothesis_avx2(&self, index: usize) -> Option<Hypothesis> {
+        self.hypothesis_portable(index)
+    }
+
+    #[inline(always)]
+    fn hypothesis_portable(&self, index: usize) -> Option<Hypothesis> {
+        let Context { points, probe, sampler, seed, tau2, probe_min } = *self;
+        let sample = sampler.draw(seed, index);
+        let bearings = sample.map(|k| points.bearing(k));
+        let world = sample.map(|k| points.world(k));
+        let solutions = p3p::solve(&bearings, &world);
+        let pose = if probe.len() < points.len() {
+            let (pose, probe_inliers) = solutions
+                .as_slice()
+                .iter()
+                .map(|pose| (*pose, probe.count_inliers(pose, tau2)))
+                .reduce(|best, next| if next.1 > best.1 { next } else { best })?;
+            if probe_inliers < probe_min {
+                return None;
+            }
+            pose
+        } else {
+            // Few correspondences: the probe would be all of them, so score every solution.
+            let (pose, cost, inliers) = solutions
+                .as_slice()
+                .iter()
+                .map(|pose| {
+                    let (cost, inliers) = points.msac(pose, tau2);
+                    (*pose, cost, inliers)
+                })
+                .reduce(|best, next| if next.1 < best.1 { next } else { best })?;
+            return Some(Hypothesis { pose, cost, inliers, index });
+        };
+        let (cost, inliers) = points.msac(&pose, tau2);
+        Some(Hypothesis { pose, cost, inliers, index })
+    }
 }
 
 /// The better of two hypotheses: lower cost, then lower index.
@@ -154,12 +197,11 @@ fn probe_threshold(ratio: f64) -> usize {
 
 /// A fixed pseudo-random subset of the correspondences for the probe.
 fn probe_indices(n: usize, seed: u64) -> Vec<usize> {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    rng.set_stream(u64::MAX);
+    let mut rng = SplitMix64::stream(seed, u64::MAX);
     let mut indices: Vec<usize> = (0..n).collect();
     let take = PROBE_SIZE.min(n);
     for i in 0..take {
-        let j = rng.random_range(i..n);
+        let j = i + rng.below(n - i);
         indices.swap(i, j);
     }
     indices.truncate(take);
@@ -178,10 +220,9 @@ fn prefix_inliers(points: &Points, sampler: &Sampler<'_>, pose: &WorldToCamera, 
     prefix
 }
 
-/// Draws samples of four, uniformly or (PROSAC-style) from a pool of the least uncertain
+/// Draws samples of three, uniformly or (PROSAC-style) from a pool of the least uncertain
 /// correspondences that grows with the hypothesis index: after `t` of `growth` hypotheses
-/// it holds about n (t / growth)^(1/4) points, the share at which a sample of four from the
-/// pool is as likely as ever to be all-inlier.
+/// it holds about n (t / growth)^(1/3) points, PROSAC's schedule for samples of three.
 struct Sampler<'a> {
     n: usize,
     order: Option<&'a [u32]>,
@@ -193,7 +234,7 @@ impl Sampler<'_> {
         if self.order.is_none() {
             return self.n;
         }
-        let share = ((index + 1) as f64 / self.growth as f64).powf(0.25);
+        let share = ((index + 1) as f64 / self.growth as f64).cbrt();
         ((self.n as f64 * share).ceil() as usize).clamp(MIN_POOL.min(self.n), self.n)
     }
 
@@ -204,7 +245,8 @@ impl Sampler<'_> {
     fn log_miss_probability(&self, range: std::ops::Range<usize>, prefix_inliers: &[u32]) -> f64 {
         let miss = |pool: usize| {
             let inliers = prefix_inliers[pool] as f64;
-            let all_inlier: f64 = (0..4).map(|j| ((inliers - j as f64) / (pool - j) as f64).max(0.0)).product();
+            let all_inlier: f64 =
+                (0..SAMPLE).map(|j| ((inliers - j as f64) / (pool - j) as f64).max(0.0)).product();
             (-all_inlier).ln_1p()
         };
         match self.order {
@@ -217,19 +259,46 @@ impl Sampler<'_> {
         self.order.map_or(rank, |order| order[rank] as usize)
     }
 
-    fn draw(&self, seed: u64, index: usize) -> [usize; 4] {
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        rng.set_stream(index as u64);
+    fn draw(&self, seed: u64, index: usize) -> [usize; SAMPLE] {
+        let mut rng = SplitMix64::stream(seed, index as u64);
         let pool = self.pool_size(index);
-        let mut sample = [0usize; 4];
+        let mut sample = [0usize; SAMPLE];
         let mut len = 0;
-        while len < 4 {
-            let rank = rng.random_range(0..pool);
+        while len < SAMPLE {
+            let rank = rng.below(pool);
             if !sample[..len].contains(&rank) {
                 sample[len] = rank;
                 len += 1;
             }
         }
         sample.map(|rank| self.point_at(rank))
+    }
+}
+
+/// SplitMix64 (Steele, Lea & Flood 2014) with one stream per hypothesis: a few nanoseconds
+/// to start and draw from, where seeding a ChaCha generator per hypothesis costs a hundred,
+/// and its output is fixed by this code rather than by a dependency's version.
+struct SplitMix64(u64);
+
+impl SplitMix64 {
+    const GAMMA: u64 = 0x9e37_79b9_7f4a_7c15;
+
+    fn stream(seed: u64, index: u64) -> SplitMix64 {
+        let mut start = SplitMix64(seed);
+        let key = start.next();
+        SplitMix64(key ^ SplitMix64(index).next())
+    }
+
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(Self::GAMMA);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in `0..n` by multiply-shift; its bias of at most n / 2^64 is immaterial.
+    fn below(&mut self, n: usize) -> usize {
+        ((self.next() as u128 * n as u128) >> 64) as usize
     }
 }

@@ -145,7 +145,12 @@ fn chunked<K: Kernel>(points: &Points, pose: &WorldToCamera, kernel: &K) -> Norm
     let motion = Motion::new(pose);
     let chunk = |c: usize| {
         let range = c * CHUNK..((c + 1) * CHUNK).min(points.len());
-        vectorised::run(|| accumulate(points, &motion, kernel, range))
+        if vectorised::available() {
+            // SAFETY: the CPU has the features `accumulate_avx2` is compiled for.
+            unsafe { accumulate_avx2(points, &motion, kernel, range) }
+        } else {
+            accumulate(points, &motion, kernel, range)
+        }
     };
     let chunks = points.len().div_ceil(CHUNK);
     let partial: Vec<Normal> = if points.len() >= PARALLEL_MIN {
@@ -218,6 +223,16 @@ impl Kernel for Cauchy {
     fn block_cost(&self, terms: &[f64; LANES]) -> f64 {
         self.scale2 * terms.iter().product::<f64>().ln()
     }
+}
+
+#[cfg_attr(target_arch = "x86_64", target_feature(enable = "avx2,fma"))]
+fn accumulate_avx2<K: Kernel>(
+    points: &Points,
+    motion: &Motion,
+    kernel: &K,
+    range: std::ops::Range<usize>,
+) -> Normal {
+    accumulate(points, motion, kernel, range)
 }
 
 #[inline(always)]

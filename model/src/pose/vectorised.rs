@@ -1,22 +1,20 @@
-//! Runs the hot loops with AVX2 and FMA where the CPU has them. The loops are written to
-//! auto-vectorise, but a default x86-64 build may only use SSE2; detecting the features at
-//! run time keeps one portable binary.
+//! The hot loops are written to auto-vectorise, but a default x86-64 build may only use
+//! SSE2. Each hot function therefore has a twin compiled with AVX2 + FMA, chosen at run time
+//! when the CPU has them, so one portable binary runs at full width.
+//!
+//! The twin must be a named function that inlines the portable body (`#[inline(always)]`):
+//! a closure passed to a `#[target_feature]` function is compiled without the features
+//! unless the optimiser happens to inline it.
 
-/// Calls `f`, compiled for AVX2 + FMA when the running CPU supports them.
-#[inline(always)]
-pub(crate) fn run<R>(f: impl FnOnce() -> R) -> R {
+/// Whether the AVX2 + FMA twins may run on this CPU (detected once, then cached).
+#[inline]
+pub(crate) fn available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the features the function is compiled for were detected just above.
-            return unsafe { with_avx2_fma(f) };
-        }
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
     }
-    f()
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn with_avx2_fma<R>(f: impl FnOnce() -> R) -> R {
-    f()
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
 }
