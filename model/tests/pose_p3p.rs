@@ -72,7 +72,8 @@ fn true_pose_is_among_the_solutions() {
         let p = problem(seed);
         let scale = 1.0 + p.truth.translation.norm();
         let found = lambda_twist(&p.bearings, &p.points).as_slice().iter().any(|s| {
-            rotation_error(s, &p.truth) < 1e-6 && (s.translation - p.truth.translation).norm() < 1e-6 * scale
+            rotation_error(s, &p.truth) < 1e-6
+                && (s.translation - p.truth.translation).norm() < 1e-6 * scale
         });
         missed += !found as u64;
     }

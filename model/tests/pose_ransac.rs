@@ -99,7 +99,10 @@ fn few_inliers_in_a_patch_are_not_trusted() {
     }
     let estimate = solve(&s, false);
     assert!(
-        matches!(estimate.verdict, Verdict::NotLocalized { reason: NotLocalizedReason::ClusteredInliers { .. } }),
+        matches!(
+            estimate.verdict,
+            Verdict::NotLocalized { reason: NotLocalizedReason::ClusteredInliers { .. } }
+        ),
         "{estimate:?}"
     );
     assert!(estimate.pose.is_none());
@@ -129,12 +132,16 @@ fn unusable_input_is_an_error() {
 
     for bad in [0.0, -525.0, f64::NAN] {
         let intrinsics = Intrinsics { fx: bad, ..CAMERA };
-        assert!(refused(px, pt, &intrinsics).contains("intrinsics") || refused(px, pt, &intrinsics).contains("focal"));
+        assert!(
+            refused(px, pt, &intrinsics).contains("intrinsics")
+                || refused(px, pt, &intrinsics).contains("focal")
+        );
     }
 
     let coincident = vec![[1.0, 2.0, 3.0]; 50];
     assert!(refused(px, &coincident, &CAMERA).contains("coincide"));
-    let collinear: Vec<[f64; 3]> = (0..50).map(|i| [i as f64 * 0.1, 1.0 + i as f64 * 0.05, -2.0]).collect();
+    let collinear: Vec<[f64; 3]> =
+        (0..50).map(|i| [i as f64 * 0.1, 1.0 + i as f64 * 0.05, -2.0]).collect();
     assert!(refused(px, &collinear, &CAMERA).contains("collinear"));
     let same_pixel = vec![[100.0, 100.0]; 50];
     assert!(refused(&same_pixel, pt, &CAMERA).contains("pixels coincide"));
@@ -143,9 +150,15 @@ fn unusable_input_is_an_error() {
 
     let sigma = vec![-1.0; 50];
     let input = Correspondences { pixels: px, points: pt, uncertainties: Some(&sigma) };
-    assert!(matches!(solve_pose(&input, &CAMERA, &RansacOptions::default()), Err(Error::InvalidInput(_))));
+    assert!(matches!(
+        solve_pose(&input, &CAMERA, &RansacOptions::default()),
+        Err(Error::InvalidInput(_))
+    ));
     let options = RansacOptions { confidence: 1.0, ..RansacOptions::default() };
-    assert!(matches!(solve_pose(&s.correspondences(false), &CAMERA, &options), Err(Error::InvalidInput(_))));
+    assert!(matches!(
+        solve_pose(&s.correspondences(false), &CAMERA, &options),
+        Err(Error::InvalidInput(_))
+    ));
 }
 
 #[test]
@@ -153,8 +166,38 @@ fn too_few_inliers_is_the_reason_for_noise() {
     let s = scene(2, 1000, 1.0, 0.0);
     let estimate = solve(&s, false);
     assert!(
-        matches!(estimate.verdict, Verdict::NotLocalized { reason: NotLocalizedReason::TooFewInliers { .. } }),
+        matches!(
+            estimate.verdict,
+            Verdict::NotLocalized { reason: NotLocalizedReason::TooFewInliers { .. } }
+        ),
         "{:?}",
         estimate.verdict
     );
+}
+
+#[test]
+fn uncertainty_order_cuts_the_hypotheses_at_high_outlier_ratios() {
+    let s = scene(21, 1200, 0.9, 1.0);
+    let ordered = solve(&s, true);
+    let uniform = solve(&s, false);
+    assert!(ordered.is_localized() && uniform.is_localized());
+    assert!(
+        ordered.iterations * 5 < uniform.iterations,
+        "{} vs {}",
+        ordered.iterations,
+        uniform.iterations
+    );
+}
+
+#[test]
+fn misleading_uncertainties_slow_the_search_but_do_not_break_it() {
+    let mut s = scene(22, 1200, 0.6, 1.0);
+    // Inliers now look the least trustworthy.
+    for (sigma, inlier) in s.uncertainties.iter_mut().zip(&s.inlier) {
+        *sigma = if *inlier { 1.0 + *sigma } else { *sigma };
+    }
+    let estimate = solve(&s, true);
+    assert!(estimate.is_localized(), "{:?}", estimate.verdict);
+    let error = pose_error(&estimate.pose.unwrap().isometry(), &s.truth);
+    assert!(error.rotation_deg < 0.2 && error.translation_m < 0.02, "{error:?}");
 }

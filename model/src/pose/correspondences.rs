@@ -67,10 +67,13 @@ pub fn read_file(path: &Path) -> Result<Vec<CorrespondenceSet>, Error> {
     let value: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| bad(format!("not JSON: {e}")))?;
     let parse_set = |index: usize, value: serde_json::Value| {
-        serde_json::from_value::<CorrespondenceSet>(value).map_err(|e| bad(format!("set {index}: {e}")))
+        serde_json::from_value::<CorrespondenceSet>(value)
+            .map_err(|e| bad(format!("set {index}: {e}")))
     };
     match value {
-        serde_json::Value::Array(sets) => sets.into_iter().enumerate().map(|(i, s)| parse_set(i, s)).collect(),
+        serde_json::Value::Array(sets) => {
+            sets.into_iter().enumerate().map(|(i, s)| parse_set(i, s)).collect()
+        }
         serde_json::Value::Object(mut file) if file.contains_key("sets") => {
             let serde_json::Value::Array(sets) = file.remove("sets").unwrap_or_default() else {
                 return Err(bad("\"sets\" must be an array".into()));
@@ -101,9 +104,15 @@ pub fn read_file(path: &Path) -> Result<Vec<CorrespondenceSet>, Error> {
 
 /// Solves one set with its own options (or the defaults).
 pub fn solve_set(index: usize, set: &CorrespondenceSet) -> SolveReport {
-    let mut report =
-        SolveReport { index, name: set.name.clone(), error: None, estimate: None, pose_error: None };
-    let truth = match set.ground_truth.map(|m| rigid_from_matrix(&Matrix4::from_fn(|r, c| m[r][c]))) {
+    let mut report = SolveReport {
+        index,
+        name: set.name.clone(),
+        error: None,
+        estimate: None,
+        pose_error: None,
+    };
+    let truth = match set.ground_truth.map(|m| rigid_from_matrix(&Matrix4::from_fn(|r, c| m[r][c])))
+    {
         Some(Err(e)) => {
             report.error = Some(format!("ground_truth: {e}"));
             return report;
@@ -114,7 +123,8 @@ pub fn solve_set(index: usize, set: &CorrespondenceSet) -> SolveReport {
     let options = set.options.clone().unwrap_or_default();
     match solve_pose(&set.correspondences(), &set.intrinsics, &options) {
         Ok(estimate) => {
-            report.pose_error = estimate.pose.zip(truth).map(|(p, t)| pose_error(&p.isometry(), &t));
+            report.pose_error =
+                estimate.pose.zip(truth).map(|(p, t)| pose_error(&p.isometry(), &t));
             report.estimate = Some(estimate);
         }
         Err(e) => report.error = Some(e.to_string()),

@@ -51,13 +51,24 @@ pub enum Verdict {
 pub enum NotLocalizedReason {
     /// No sample produced a pose consistent with its own fourth point.
     NoHypothesis,
-    TooFewInliers { inliers: usize, required: usize },
-    LowInlierRatio { ratio: f64, required: f64 },
+    TooFewInliers {
+        inliers: usize,
+        required: usize,
+    },
+    LowInlierRatio {
+        ratio: f64,
+        required: f64,
+    },
     /// The inliers are bunched in a small patch or along a line of the image.
-    ClusteredInliers { spread_px: f64, required: f64 },
+    ClusteredInliers {
+        spread_px: f64,
+        required: f64,
+    },
     /// The inliers do not pin the pose down (e.g. all in a small image patch); no `pose_std`
     /// means the normal equations were singular.
-    IllConditioned { pose_std: Option<PoseStd> },
+    IllConditioned {
+        pose_std: Option<PoseStd>,
+    },
 }
 
 impl fmt::Display for NotLocalizedReason {

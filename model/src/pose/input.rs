@@ -68,10 +68,10 @@ impl Prepared {
         if let Some(i) = input.points.iter().position(|p| !p.iter().all(|v| v.is_finite())) {
             return Err(invalid(format!("scene point {i} is not finite: {:?}", input.points[i])));
         }
-        if let Some(u) = input.uncertainties {
-            if let Some(i) = u.iter().position(|s| !(s.is_finite() && *s >= 0.0)) {
-                return Err(invalid(format!("uncertainty {i} is {}, not finite and >= 0", u[i])));
-            }
+        if let Some(u) = input.uncertainties
+            && let Some(i) = u.iter().position(|s| !(s.is_finite() && *s >= 0.0))
+        {
+            return Err(invalid(format!("uncertainty {i} is {}, not finite and >= 0", u[i])));
         }
         check_scene_points(input.points)?;
         check_pixels(input.pixels)?;
@@ -309,7 +309,13 @@ impl Motion {
     /// Squared pixel error of a correspondence and whether the point is in front of the
     /// camera (z = 0 gives NaN, which fails any `<` test).
     #[inline(always)]
-    pub fn squared_error(&self, fx: f64, fy: f64, normalised: [f64; 2], world: [f64; 3]) -> (f64, bool) {
+    pub fn squared_error(
+        &self,
+        fx: f64,
+        fy: f64,
+        normalised: [f64; 2],
+        world: [f64; 3],
+    ) -> (f64, bool) {
         let (cx, cy, cz) = self.apply(world[0], world[1], world[2]);
         let inv_z = 1.0 / cz;
         let eu = fx * (cx * inv_z - normalised[0]);

@@ -64,7 +64,10 @@ pub fn summarize(errors: &[Option<PoseError>], extra_thresholds: &[Threshold]) -
         .chain(extra_thresholds.iter().copied())
         .map(|threshold| Within {
             threshold,
-            share: share(errors.iter().filter(|e| e.is_some_and(|e| threshold.admits(&e))).count(), errors.len()),
+            share: share(
+                errors.iter().filter(|e| e.is_some_and(|e| threshold.admits(&e))).count(),
+                errors.len(),
+            ),
         })
         .collect();
     Summary {
@@ -85,7 +88,10 @@ pub struct CurvePoint {
 
 /// The cumulative distribution of `errors` (one kind, e.g. translation in metres; use
 /// infinity for frames not localized) at each of `thresholds`.
-pub fn cumulative_curve(errors: &[f64], thresholds: impl IntoIterator<Item = f64>) -> Vec<CurvePoint> {
+pub fn cumulative_curve(
+    errors: &[f64],
+    thresholds: impl IntoIterator<Item = f64>,
+) -> Vec<CurvePoint> {
     let mut sorted = errors.to_vec();
     sorted.sort_by(f64::total_cmp);
     thresholds

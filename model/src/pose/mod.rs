@@ -20,7 +20,9 @@ use std::time::Instant;
 
 use nalgebra::{Matrix3, Vector3};
 
-pub use estimate::{CameraPose, ErrorStats, NotLocalizedReason, PoseEstimate, PoseStd, Timing, Verdict};
+pub use estimate::{
+    CameraPose, ErrorStats, NotLocalizedReason, PoseEstimate, PoseStd, Timing, Verdict,
+};
 pub use input::Correspondences;
 pub use options::{RansacOptions, RobustLoss};
 
@@ -85,8 +87,10 @@ pub fn solve_pose(
     estimate.reprojection_error_px = error_stats(&mut errors);
     estimate.refinement_iterations = refined.iterations;
     let std = refine::pose_std(&inliers, &refined.pose);
-    estimate.pose_std =
-        std.map(|(rotation, position)| PoseStd { rotation_deg: rotation.to_degrees(), position_m: position });
+    estimate.pose_std = std.map(|(rotation, position)| PoseStd {
+        rotation_deg: rotation.to_degrees(),
+        position_m: position,
+    });
     estimate.verdict = verdict(&estimate, options);
     if estimate.is_localized() {
         estimate.pose = Some(CameraPose::from_world_to_camera(&refined.pose));
@@ -98,7 +102,10 @@ pub fn solve_pose(
 
 fn verdict(estimate: &PoseEstimate, options: &RansacOptions) -> Verdict {
     let reason = if estimate.inliers < options.min_inliers {
-        NotLocalizedReason::TooFewInliers { inliers: estimate.inliers, required: options.min_inliers }
+        NotLocalizedReason::TooFewInliers {
+            inliers: estimate.inliers,
+            required: options.min_inliers,
+        }
     } else if estimate.inlier_ratio < options.min_inlier_ratio {
         NotLocalizedReason::LowInlierRatio {
             ratio: estimate.inlier_ratio,

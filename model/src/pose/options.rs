@@ -90,7 +90,7 @@ impl RansacOptions {
         if !(0.0..=1.0).contains(&self.min_inlier_ratio) {
             return bad("min_inlier_ratio must lie in [0, 1]");
         }
-        if !(self.min_inlier_spread_px >= 0.0) {
+        if !self.min_inlier_spread_px.is_finite() || self.min_inlier_spread_px < 0.0 {
             return bad("min_inlier_spread_px must be >= 0");
         }
         if !positive(self.max_rotation_std_deg) || !positive(self.max_position_std_m) {

@@ -47,8 +47,9 @@ pub(crate) fn solve(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) ->
     let d13 = x1 - x3;
     let d12xd13 = d12.cross(&d13);
     // The world triangle basis; singular when the three points are collinear or coincide.
-    let Some(world_basis_inv) =
-        Matrix3::from_columns(&[d12, d13, d12xd13]).try_inverse().filter(|m| m.iter().all(|v| v.is_finite()))
+    let Some(world_basis_inv) = Matrix3::from_columns(&[d12, d13, d12xd13])
+        .try_inverse()
+        .filter(|m| m.iter().all(|v| v.is_finite()))
     else {
         return solutions;
     };
@@ -85,7 +86,7 @@ pub(crate) fn solve(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) ->
             // The sum of the three quadrics is positive definite for distinct bearings, so it
             // fixes the scale without a division by a vanishing form.
             let form = dir.dot(&(sum_of_quadrics * dir));
-            if !(form > 0.0) {
+            if form.is_nan() || form <= 0.0 {
                 continue;
             }
             let mut depths = dir * (sum_of_distances / form).sqrt();
@@ -93,7 +94,7 @@ pub(crate) fn solve(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) ->
                 depths = -depths;
             }
             refine_depths(&mut depths, [a12, a13, a23], [b12, b13, b23]);
-            if depths.iter().any(|l| !(*l > 0.0)) {
+            if depths.iter().any(|l| l.is_nan() || *l <= 0.0) {
                 continue;
             }
             let c1 = y1 * depths.x;
@@ -291,7 +292,7 @@ fn refine_depths(depths: &mut Vector3<f64>, a: [f64; 3], b: [f64; 3]) {
         let (j21, j23) = (2.0 * l1 + b[1] * l3, 2.0 * l3 + b[1] * l1);
         let (j32, j33) = (2.0 * l2 + b[2] * l3, 2.0 * l3 + b[2] * l2);
         let det = -j11 * j23 * j32 - j12 * j21 * j33;
-        if !(det.abs() > 1e-300) {
+        if det.is_nan() || det.abs() <= 1e-300 {
             return;
         }
         let step = Vector3::new(

@@ -73,10 +73,16 @@ pub(crate) fn ransac(data: &Prepared, options: &RansacOptions) -> RansacOutcome 
             break;
         }
         let end = (drawn + batch).min(options.max_iterations);
-        let probe_min = best
-            .map_or(0, |b| probe_threshold(b.inliers as f64 / n as f64))
-            .max(MIN_PROBE_INLIERS);
-        let context = Context { points, probe: &probe, sampler: &sampler, seed: options.seed, tau2, probe_min };
+        let probe_min =
+            best.map_or(0, |b| probe_threshold(b.inliers as f64 / n as f64)).max(MIN_PROBE_INLIERS);
+        let context = Context {
+            points,
+            probe: &probe,
+            sampler: &sampler,
+            seed: options.seed,
+            tau2,
+            probe_min,
+        };
         let generate = |i| context.hypothesis(i);
         let found =
             (drawn..end).into_par_iter().with_min_len(4).filter_map(generate).reduce_with(better);
@@ -171,7 +177,12 @@ fn better(a: Hypothesis, b: Hypothesis) -> Hypothesis {
 
 /// Least-squares polish of a new best hypothesis on a subset of its inliers; kept only if
 /// it lowers the cost over all correspondences.
-fn locally_optimise(points: &Points, hypothesis: &mut Hypothesis, options: &RansacOptions, tau2: f64) {
+fn locally_optimise(
+    points: &Points,
+    hypothesis: &mut Hypothesis,
+    options: &RansacOptions,
+    tau2: f64,
+) {
     let inliers = points.inliers(&hypothesis.pose, tau2);
     if inliers.len() < 6 {
         return;
@@ -179,7 +190,8 @@ fn locally_optimise(points: &Points, hypothesis: &mut Hypothesis, options: &Rans
     let stride = inliers.len().div_ceil(LOCAL_OPTIMISATION_POINTS);
     let subset = points.subset(inliers.iter().copied().step_by(stride));
     let polished =
-        refine::optimise(&subset, hypothesis.pose, &options.loss, LOCAL_OPTIMISATION_ITERATIONS).pose;
+        refine::optimise(&subset, hypothesis.pose, &options.loss, LOCAL_OPTIMISATION_ITERATIONS)
+            .pose;
     let (cost, count) = points.msac(&polished, tau2);
     if cost < hypothesis.cost {
         hypothesis.pose = polished;
@@ -209,7 +221,12 @@ fn probe_indices(n: usize, seed: u64) -> Vec<usize> {
 }
 
 /// Running count of the hypothesis's inliers along the sampling order.
-fn prefix_inliers(points: &Points, sampler: &Sampler<'_>, pose: &WorldToCamera, tau2: f64) -> Vec<u32> {
+fn prefix_inliers(
+    points: &Points,
+    sampler: &Sampler<'_>,
+    pose: &WorldToCamera,
+    tau2: f64,
+) -> Vec<u32> {
     let mut prefix = Vec::with_capacity(points.len() + 1);
     prefix.push(0);
     let mut count = 0;

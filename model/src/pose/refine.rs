@@ -9,9 +9,9 @@
 use nalgebra::{Matrix6, Rotation3, Vector3, Vector6};
 use rayon::prelude::*;
 
-use super::{WorldToCamera, vectorised};
 use super::input::{Motion, Points};
 use super::options::{RansacOptions, RobustLoss};
+use super::{WorldToCamera, vectorised};
 
 const CHUNK: usize = 512;
 /// Below this many correspondences the chunks run on the calling thread.
@@ -159,7 +159,11 @@ fn chunked<K: Kernel>(points: &Points, pose: &WorldToCamera, kernel: &K) -> Norm
         (0..chunks).map(chunk).collect()
     };
     let zero = Normal { h: Matrix6::zeros(), g: Vector6::zeros(), cost: 0.0 };
-    partial.into_iter().fold(zero, |s, p| Normal { h: s.h + p.h, g: s.g + p.g, cost: s.cost + p.cost })
+    partial.into_iter().fold(zero, |s, p| Normal {
+        h: s.h + p.h,
+        g: s.g + p.g,
+        cost: s.cost + p.cost,
+    })
 }
 
 /// Correspondences processed side by side: the per-lane arithmetic is written so that the
@@ -203,7 +207,8 @@ impl Kernel for Huber {
         let e = squared_error.sqrt();
         let inside = e <= self.scale;
         let weight = if inside { 1.0 } else { self.scale / e };
-        let term = if inside { squared_error } else { 2.0 * self.scale * e - self.scale * self.scale };
+        let term =
+            if inside { squared_error } else { 2.0 * self.scale * e - self.scale * self.scale };
         (weight, term)
     }
     #[inline(always)]
@@ -286,15 +291,16 @@ fn accumulate<K: Kernel>(
             for b in a..6 {
                 for l in 0..LANES {
                     sums[entry][l] += weight[l]
-                        * (jacobian[a][l] * jacobian[b][l] + jacobian[6 + a][l] * jacobian[6 + b][l]);
+                        * (jacobian[a][l] * jacobian[b][l]
+                            + jacobian[6 + a][l] * jacobian[6 + b][l]);
                 }
                 entry += 1;
             }
         }
         for a in 0..6 {
             for l in 0..LANES {
-                sums[21 + a][l] +=
-                    weight[l] * (jacobian[a][l] * residual[0][l] + jacobian[6 + a][l] * residual[1][l]);
+                sums[21 + a][l] += weight[l]
+                    * (jacobian[a][l] * residual[0][l] + jacobian[6 + a][l] * residual[1][l]);
             }
         }
         cost += kernel.block_cost(&terms);

@@ -51,7 +51,11 @@ pub fn random_rotation(rng: &mut impl Rng) -> UnitQuaternion<f64> {
 
 /// Camera-to-world pose inside a 10 m room.
 pub fn random_pose(rng: &mut impl Rng) -> Isometry3<f64> {
-    let t = Vector3::new(rng.random_range(-5.0..5.0), rng.random_range(-5.0..5.0), rng.random_range(-2.0..2.0));
+    let t = Vector3::new(
+        rng.random_range(-5.0..5.0),
+        rng.random_range(-5.0..5.0),
+        rng.random_range(-2.0..2.0),
+    );
     Isometry3::from_parts(Translation3::from(t), random_rotation(rng))
 }
 
@@ -63,7 +67,8 @@ pub fn scene(seed: u64, n: usize, outlier_ratio: f64, noise_px: f64) -> Scene {
     let mut rng = rng(seed);
     let truth = random_pose(&mut rng);
     let outliers = (n as f64 * outlier_ratio).round() as usize;
-    let mut scene = Scene { pixels: vec![], points: vec![], uncertainties: vec![], inlier: vec![], truth };
+    let mut scene =
+        Scene { pixels: vec![], points: vec![], uncertainties: vec![], inlier: vec![], truth };
     for i in 0..n {
         let pixel = random_pixel(&mut rng);
         let depth = rng.random_range(1.0..6.0);
@@ -71,7 +76,10 @@ pub fn scene(seed: u64, n: usize, outlier_ratio: f64, noise_px: f64) -> Scene {
         let world = truth * camera_point;
         let inlier = i >= outliers;
         let (pixel, sigma) = if inlier {
-            let noisy = [pixel[0] + noise_px * gaussian(&mut rng), pixel[1] + noise_px * gaussian(&mut rng)];
+            let noisy = [
+                pixel[0] + noise_px * gaussian(&mut rng),
+                pixel[1] + noise_px * gaussian(&mut rng),
+            ];
             (noisy, 0.05 * (0.5 * gaussian(&mut rng)).exp())
         } else {
             // A plausible scene point seen at the wrong pixel.

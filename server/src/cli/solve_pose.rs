@@ -19,7 +19,8 @@ pub struct SolvePoseArgs {
 }
 
 pub fn run(args: &SolvePoseArgs) -> anyhow::Result<()> {
-    let mut sets = read_file(&args.file).with_context(|| format!("reading {}", args.file.display()))?;
+    let mut sets =
+        read_file(&args.file).with_context(|| format!("reading {}", args.file.display()))?;
     for set in &mut sets {
         let options = set.options.get_or_insert_with(Default::default);
         if let Some(seed) = args.seed {
