@@ -20,7 +20,8 @@ much faster at high outlier ratios. OpenCV runs single-threaded (it does not par
 solvePnPRansac; USAC's parallel mode was slower here); ours uses rayon's default pool.
 
 Uncertainties mimic a network's: log-normal, lower on average for inliers but overlapping.
-Our solver runs twice: ordered by them (PROSAC-style) and ignoring them (uniform sampling).
+Our solver runs three times: ordered by them (PROSAC-style), ignoring them (uniform
+sampling), and ignoring them on one thread (RAYON_NUM_THREADS=1).
 
     pip install opencv-python-headless numpy
     CARGO_TARGET_DIR=/work/main/target cargo build --release -p ofvl-server
@@ -102,9 +103,10 @@ def pose_error(rotation, centre, truth):
     return t_err, r_err
 
 
-def run_ofvl(binary, path, ignore_uncertainties):
+def run_ofvl(binary, path, ignore_uncertainties, threads=None):
     command = [binary, "solve-pose", path] + (["--ignore-uncertainties"] if ignore_uncertainties else [])
-    out = subprocess.run(command, check=True, capture_output=True, text=True).stdout
+    env = dict(os.environ, **({"RAYON_NUM_THREADS": str(threads)} if threads else {}))
+    out = subprocess.run(command, check=True, capture_output=True, text=True, env=env).stdout
     results = []
     for line in out.splitlines():
         report = json.loads(line)
@@ -196,9 +198,10 @@ def main():
             write_file(path, cell)
             ours = ofvl_outcomes(run_ofvl(args.ofvl, path, False), cell)
             uniform = ofvl_outcomes(run_ofvl(args.ofvl, path, True), cell)
+            single = ofvl_outcomes(run_ofvl(args.ofvl, path, True, threads=1), cell)
             classic = [run_opencv(s, args, usac=False) for _, s in cell]
             usac = [run_opencv(s, args, usac=True) for _, s in cell]
-            rows.append((n, ratio, summarize(ours), summarize(uniform), summarize(classic), summarize(usac)))
+            rows.append((n, ratio, summarize(ours), summarize(uniform), summarize(single), summarize(classic), summarize(usac)))
             print(f"done n={n} outliers={ratio:.0%}", file=sys.stderr)
 
     print(f"{args.sets} sets per row; success = within {SUCCESS_T_M * 100:.0f} cm / {SUCCESS_R_DEG:.0f} deg; "
@@ -208,7 +211,8 @@ def main():
     print("| points | outliers | solver | success | wrong poses | median rot (deg) | median t (cm) | median time (ms) |")
     print("|---:|---:|---|---:|---:|---:|---:|---:|")
     for n, ratio, *summaries in rows:
-        names = ["ofvl (uncertainty order)", "ofvl (uniform)", "OpenCV P3P RANSAC", "OpenCV USAC"]
+        names = ["ofvl (uncertainty order)", "ofvl (uniform)", "ofvl (uniform, 1 thread)", "OpenCV P3P RANSAC",
+                 "OpenCV USAC"]
         for name, (success, wrong, r, t, ms) in zip(names, summaries):
             print(f"| {n} | {ratio:.0%} | {name} | {success:.0%} | {wrong} | {fmt_err(r, 1, 3)} | {fmt_err(t, 100, 2)} | {ms:.2f} |")
 
