@@ -32,9 +32,12 @@ pub fn run(args: &SolvePoseArgs) -> anyhow::Result<()> {
     }
     let mut out = std::io::stdout().lock();
     for (index, set) in sets.iter().enumerate() {
-        serde_json::to_writer(&mut out, &solve_set(index, set))?;
-        writeln!(out)?;
+        let line = serde_json::to_string(&solve_set(index, set))?;
+        match writeln!(out, "{line}").and_then(|()| out.flush()) {
+            // A reader that stops early (`| head`) is not an error.
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(()),
+            result => result?,
+        }
     }
-    out.flush()?;
     Ok(())
 }
