@@ -174,3 +174,30 @@ fn too_few_inliers_is_the_reason_for_noise() {
         estimate.verdict
     );
 }
+
+#[test]
+fn uncertainty_order_cuts_the_hypotheses_at_high_outlier_ratios() {
+    let s = scene(21, 1200, 0.9, 1.0);
+    let ordered = solve(&s, true);
+    let uniform = solve(&s, false);
+    assert!(ordered.is_localized() && uniform.is_localized());
+    assert!(
+        ordered.iterations * 5 < uniform.iterations,
+        "{} vs {}",
+        ordered.iterations,
+        uniform.iterations
+    );
+}
+
+#[test]
+fn misleading_uncertainties_slow_the_search_but_do_not_break_it() {
+    let mut s = scene(22, 1200, 0.6, 1.0);
+    // Inliers now look the least trustworthy.
+    for (sigma, inlier) in s.uncertainties.iter_mut().zip(&s.inlier) {
+        *sigma = if *inlier { 1.0 + *sigma } else { *sigma };
+    }
+    let estimate = solve(&s, true);
+    assert!(estimate.is_localized(), "{:?}", estimate.verdict);
+    let error = pose_error(&estimate.pose.unwrap().isometry(), &s.truth);
+    assert!(error.rotation_deg < 0.2 && error.translation_m < 0.02, "{error:?}");
+}
