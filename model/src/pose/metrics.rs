@@ -44,7 +44,10 @@ impl Threshold {
 pub struct Summary {
     pub frames: usize,
     pub localized: usize,
+    /// Infinite when most frames were not localized; `null` in JSON.
+    #[serde(with = "infinite_as_null")]
     pub median_translation_m: f64,
+    #[serde(with = "infinite_as_null")]
     pub median_rotation_deg: f64,
     /// Share of all frames within each threshold: 5 cm / 5 deg first, then the caller's.
     pub within: Vec<Within>,
@@ -131,4 +134,22 @@ pub fn median(values: &mut [f64]) -> f64 {
 
 fn share(count: usize, total: usize) -> f64 {
     if total == 0 { 0.0 } else { count as f64 / total as f64 }
+}
+
+/// JSON has no infinity: an error that is infinite (a median over mostly unlocalized frames)
+/// is written as `null` and read back as infinity.
+mod infinite_as_null {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(value: &f64, serializer: S) -> Result<S::Ok, S::Error> {
+        if value.is_finite() {
+            serializer.serialize_f64(*value)
+        } else {
+            serializer.serialize_none()
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(deserializer: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(deserializer)?.unwrap_or(f64::INFINITY))
+    }
 }
