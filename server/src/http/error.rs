@@ -32,6 +32,8 @@ pub enum ApiError {
     InvalidArchive(String),
     #[error("{0}")]
     ArchiveTooLarge(String),
+    #[error("the request took longer than {0:?}")]
+    Timeout(std::time::Duration),
     #[error("not ready: {0}")]
     Unavailable(String),
     #[error("internal error: {0}")]
@@ -56,6 +58,7 @@ impl ApiError {
             ApiError::InvalidArchive(_) => (StatusCode::BAD_REQUEST, "invalid_archive"),
             ApiError::ArchiveTooLarge(_) => (StatusCode::PAYLOAD_TOO_LARGE, "archive_too_large"),
             ApiError::Unprocessable(_) => (StatusCode::UNPROCESSABLE_ENTITY, "unprocessable"),
+            ApiError::Timeout(_) => (StatusCode::GATEWAY_TIMEOUT, "timeout"),
             ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "unavailable"),
             ApiError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),
         }

@@ -21,7 +21,6 @@ use axum::http::{Method, header};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
-use tower_http::timeout::TimeoutLayer;
 
 pub use error::ApiError;
 pub use metrics::Metrics;
@@ -62,7 +61,6 @@ pub struct AppState {
 }
 
 pub fn router(state: Arc<AppState>) -> Router {
-    let timeout = state.limits.request_timeout;
     Router::new()
         .route("/healthz", get(health::healthz))
         .route("/readyz", get(health::readyz))
@@ -79,7 +77,7 @@ pub fn router(state: Arc<AppState>) -> Router {
         .layer(DefaultBodyLimit::max(state.limits.max_body_bytes))
         .layer(middleware::from_fn_with_state(state.clone(), require_token))
         .layer(middleware::from_fn_with_state(state.clone(), record_latency))
-        .layer(TimeoutLayer::with_status_code(axum::http::StatusCode::GATEWAY_TIMEOUT, timeout))
+        .layer(middleware::from_fn_with_state(state.clone(), guard_size_and_time))
         .with_state(state)
 }
 
@@ -92,7 +90,11 @@ async fn require_token(
     let Some(token) = state.access.token.as_deref() else {
         return Ok(next.run(request).await);
     };
-    let reads = matches!(*request.method(), Method::GET | Method::HEAD | Method::OPTIONS);
+    // Localizing is a computation, not a change: it counts as a read.
+    let path = request.uri().path();
+    let reads = matches!(*request.method(), Method::GET | Method::HEAD | Method::OPTIONS)
+        || path.ends_with("/localize")
+        || path.ends_with("/localize/batch");
     let probe = matches!(request.uri().path(), "/healthz" | "/readyz");
     if probe || (reads && !state.access.guard_reads) {
         return Ok(next.run(request).await);
@@ -106,6 +108,27 @@ async fn require_token(
         Some(p) if constant_time_eq(p.as_bytes(), token.as_bytes()) => Ok(next.run(request).await),
         _ => Err(ApiError::Unauthorized),
     }
+}
+
+/// Refuses a body announced larger than the limit before reading any of it, and bounds the
+/// time a request may take; both answers carry the JSON error shape.
+async fn guard_size_and_time(
+    State(state): State<Arc<AppState>>,
+    request: Request,
+    next: Next,
+) -> Result<Response, ApiError> {
+    let limit = state.limits.max_body_bytes;
+    let announced = request
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if announced.is_some_and(|length| length > limit as u64) {
+        return Err(ApiError::PayloadTooLarge { limit });
+    }
+    tokio::time::timeout(state.limits.request_timeout, next.run(request))
+        .await
+        .map_err(|_| ApiError::Timeout(state.limits.request_timeout))
 }
 
 /// Compares secrets without an early exit, so timing does not leak the token's prefix.

@@ -1,0 +1,270 @@
+//! The whole service over HTTP: add a scene, follow its job, localize its test frames; and
+//! every endpoint's bad inputs get the documented 4xx with the JSON error shape.
+
+use std::path::PathBuf;
+use std::sync::OnceLock;
+
+use ofvl_e2e::{Catalogue, Service, TOKEN, tiny_base_model, tiny_scenes};
+use reqwest::StatusCode;
+use serde_json::{Value, json};
+
+/// Scenes and a base model, made once for all tests of this binary.
+struct Fixture {
+    _dir: tempfile::TempDir,
+    scenes: Vec<PathBuf>,
+    model: PathBuf,
+}
+
+fn fixture() -> &'static Fixture {
+    static FIXTURE: OnceLock<Fixture> = OnceLock::new();
+    FIXTURE.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let scenes = tiny_scenes(&dir.path().join("scenes"), 2, 10);
+        let model = dir.path().join("model");
+        tiny_base_model(&scenes[0], &model);
+        Fixture { scenes, model, _dir: dir }
+    })
+}
+
+async fn start(catalogue: Catalogue) -> Service {
+    let fixture = fixture();
+    Service::start(catalogue, &fixture.model, fixture.scenes[0].parent().unwrap()).await
+}
+
+async fn error_code(response: reqwest::Response) -> (StatusCode, String) {
+    let status = response.status();
+    let body: Value = response.json().await.expect("errors are JSON");
+    (status, body["error"]["code"].as_str().expect("error.code").to_owned())
+}
+
+/// Add a scene from a server folder, follow the job, then localize every test frame.
+async fn add_scene_and_localize(catalogue: Catalogue) {
+    let service = start(catalogue).await;
+    let scene = &fixture().scenes[1];
+    let accepted: Value = service
+        .client
+        .post(service.at("/v1/scenes"))
+        .bearer_auth(TOKEN)
+        .json(&json!({ "name": "new-room", "path": scene }))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let job_id = accepted["job_id"].as_str().expect("job_id");
+    let scene_id = accepted["scene_id"].as_str().expect("scene_id");
+    let job = service.wait_for_job(job_id).await;
+    assert_eq!(job["state"], "succeeded", "job: {job}");
+    assert_eq!(job["result"]["scene_id"], scene_id);
+
+    let detail: Value = service
+        .client
+        .get(service.at("/v1/scenes/new-room"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(detail["id"], scene_id);
+    assert_eq!(detail["versions"][0]["evaluation"]["frames"], 4);
+
+    let frames = ofvl_model::new_scene::test_frames(scene, None).unwrap();
+    assert!(!frames.is_empty());
+    for frame in &frames {
+        let png = std::fs::read(&frame.color_path).unwrap();
+        let k = frame.intrinsics;
+        let url = service.at(&format!(
+            "/v1/scenes/{scene_id}/localize?fx={}&fy={}&cx={}&cy={}",
+            k.fx, k.fy, k.cx, k.cy
+        ));
+        let response = service
+            .client
+            .post(url)
+            .header("content-type", "image/png")
+            .body(png)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), StatusCode::OK);
+        let answer: Value = response.json().await.unwrap();
+        match answer["status"].as_str() {
+            // A tiny network trained for seconds rarely localizes; when it claims to, the
+            // pose must be a rigid transform close to the truth.
+            Some("localized") => {
+                let t = answer["translation"].as_array().unwrap();
+                let truth = frame.pose.translation.vector;
+                let error = ((t[0].as_f64().unwrap() - truth.x).powi(2)
+                    + (t[1].as_f64().unwrap() - truth.y).powi(2)
+                    + (t[2].as_f64().unwrap() - truth.z).powi(2))
+                .sqrt();
+                assert!(error < 1.0, "a localized frame is {error} m off");
+            }
+            Some("not_localized") => {
+                assert!(answer.get("camera_to_world").is_none(), "no pose without a verdict");
+                assert!(answer["reason"]["kind"].is_string());
+            }
+            other => panic!("unexpected status {other:?}: {answer}"),
+        }
+        assert!(answer["timings_ms"]["total"].as_f64().unwrap() > 0.0);
+    }
+
+    let storage: Value =
+        service.client.get(service.at("/v1/storage")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(storage["scenes"].as_array().unwrap().len(), 2);
+    assert!(storage["separate_bytes"].as_i64() > storage["stored_bytes"].as_i64());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn add_scene_and_localize_on_sqlite() {
+    add_scene_and_localize(Catalogue::Sqlite).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn add_scene_and_localize_on_postgres() {
+    add_scene_and_localize(Catalogue::Postgres).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_inputs_get_documented_errors() {
+    let service = start(Catalogue::Sqlite).await;
+    let client = &service.client;
+    let png = std::fs::read(
+        ofvl_model::new_scene::test_frames(&fixture().scenes[0], Some(1)).unwrap()[0]
+            .color_path
+            .clone(),
+    )
+    .unwrap();
+    let localize = service.at("/v1/scenes/base-room/localize");
+    let post_image = |url: String, content_type: &'static str, body: Vec<u8>| {
+        client.post(url).header("content-type", content_type).body(body).send()
+    };
+
+    let cases: Vec<(&str, reqwest::Response, StatusCode, &str)> = vec![
+        (
+            "not an image",
+            post_image(localize.clone(), "image/png", b"hello".to_vec()).await.unwrap(),
+            StatusCode::BAD_REQUEST,
+            "invalid_image",
+        ),
+        (
+            "truncated image",
+            post_image(localize.clone(), "image/png", png[..png.len() / 2].to_vec()).await.unwrap(),
+            StatusCode::BAD_REQUEST,
+            "invalid_image",
+        ),
+        (
+            "wrong content type",
+            post_image(localize.clone(), "text/plain", png.clone()).await.unwrap(),
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+        ),
+        (
+            "unknown scene",
+            post_image(service.at("/v1/scenes/nowhere/localize"), "image/png", png.clone())
+                .await
+                .unwrap(),
+            StatusCode::NOT_FOUND,
+            "not_found",
+        ),
+        (
+            "bad intrinsics",
+            post_image(format!("{localize}?fx=-1"), "image/png", png.clone()).await.unwrap(),
+            StatusCode::BAD_REQUEST,
+            "invalid_intrinsics",
+        ),
+        (
+            "no token",
+            client
+                .post(service.at("/v1/scenes"))
+                .json(&json!({"name": "x", "path": "/"}))
+                .send()
+                .await
+                .unwrap(),
+            StatusCode::UNAUTHORIZED,
+            "unauthorized",
+        ),
+        (
+            "path outside the scene roots",
+            client
+                .post(service.at("/v1/scenes"))
+                .bearer_auth(TOKEN)
+                .json(&json!({"name": "x", "path": "/etc"}))
+                .send()
+                .await
+                .unwrap(),
+            StatusCode::BAD_REQUEST,
+            "bad_request",
+        ),
+        (
+            "malicious archive",
+            client
+                .post(service.at("/v1/scenes?name=evil"))
+                .bearer_auth(TOKEN)
+                .header("content-type", "application/x-tar")
+                .body(escaping_tar())
+                .send()
+                .await
+                .unwrap(),
+            StatusCode::BAD_REQUEST,
+            "invalid_archive",
+        ),
+        (
+            "unknown job",
+            client.get(service.at("/v1/jobs/nothing")).send().await.unwrap(),
+            StatusCode::NOT_FOUND,
+            "not_found",
+        ),
+    ];
+    for (what, response, status, code) in cases {
+        assert_eq!(error_code(response).await, (status, code.to_owned()), "{what}");
+    }
+    let (status, body) = announce_oversize_body(&service, "/v1/scenes/base-room/localize").await;
+    assert_eq!(status, 413, "oversize body: {body}");
+    assert!(body.contains("\"payload_too_large\""), "oversize body: {body}");
+}
+
+/// Announces a body over the service's limit and reads the answer without sending it: the
+/// service refuses on the `Content-Length` alone (a real client would get a broken pipe
+/// while still writing).
+async fn announce_oversize_body(service: &Service, path: &str) -> (u16, String) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let address = service.url.trim_start_matches("http://");
+    let mut stream = tokio::net::TcpStream::connect(address).await.unwrap();
+    let request = format!(
+        "POST {path} HTTP/1.1\r\nHost: {address}\r\nContent-Type: image/png\r\n\
+         Content-Length: {}\r\nConnection: close\r\n\r\n",
+        65u64 << 20
+    );
+    stream.write_all(request.as_bytes()).await.unwrap();
+    let mut answer = String::new();
+    stream.read_to_string(&mut answer).await.unwrap();
+    let status = answer.split(' ').nth(1).and_then(|s| s.parse().ok()).unwrap_or(0);
+    (status, answer)
+}
+
+/// A tar whose one entry is named `../escape.txt`, written header byte by header byte since
+/// tar writers refuse such names.
+fn escaping_tar() -> Vec<u8> {
+    let mut header = [0u8; 512];
+    let name = b"../escape.txt";
+    header[..name.len()].copy_from_slice(name);
+    header[100..107].copy_from_slice(b"0000644");
+    header[108..115].copy_from_slice(b"0000000");
+    header[116..123].copy_from_slice(b"0000000");
+    header[124..135].copy_from_slice(b"00000000005");
+    header[136..147].copy_from_slice(b"00000000000");
+    header[156] = b'0';
+    header[257..263].copy_from_slice(b"ustar\0");
+    header[263..265].copy_from_slice(b"00");
+    header[148..156].copy_from_slice(b"        ");
+    let sum: u32 = header.iter().map(|&b| u32::from(b)).sum();
+    header[148..155].copy_from_slice(format!("{sum:06o}\0").as_bytes());
+    let mut tar = header.to_vec();
+    let mut data = b"hello".to_vec();
+    data.resize(512, 0);
+    tar.extend(data);
+    tar.extend([0u8; 1024]);
+    tar
+}
