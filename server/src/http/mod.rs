@@ -5,6 +5,7 @@
 //! and shape the JSON. Errors are `ApiError`, which renders one JSON shape.
 
 mod catalogue;
+mod dashboard;
 mod error;
 mod health;
 mod localize;
@@ -78,6 +79,8 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/v1/jobs/{id}/events", get(catalogue::job_events))
         .layer(DefaultBodyLimit::max(state.limits.max_body_bytes))
         .layer(middleware::from_fn_with_state(state.clone(), require_token))
+        // After the token guard, so the page loads without a token (it holds no data).
+        .merge(dashboard::routes())
         .layer(middleware::from_fn_with_state(state.clone(), record_latency))
         .layer(TimeoutLayer::with_status_code(axum::http::StatusCode::GATEWAY_TIMEOUT, timeout))
         .with_state(state)
