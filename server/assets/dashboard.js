@@ -83,6 +83,12 @@ function threeDigits(x) {
   return x.toFixed(Math.abs(x) >= 100 ? 0 : Math.abs(x) >= 10 ? 1 : 2);
 }
 
+/** `format(x)` for a finite number, else a dash (NaN reaches JSON as null). */
+const finite = (x, format) => (Number.isFinite(x) ? format(x) : "–");
+
+/** Meters as centimeters: 0.021 -> "2.1 cm". */
+const formatMeters = (m) => finite(m, (x) => `${(100 * x).toFixed(1)} cm`);
+
 /** A share in 0..1 as a percentage: 0.853 -> "85.3%". */
 const formatPercent = (share) => `${(100 * share).toFixed(1)}%`;
 
@@ -137,9 +143,11 @@ async function api(path) {
 
 let refreshTimer = null;
 
-/** Fetches everything and redraws; on failure keeps what is shown and says what went wrong. */
+/**
+ * Fetches everything and redraws; on failure keeps what is shown and says what went wrong.
+ * `body[data-state]` says how the last refresh went (loading, ready, error); tests wait on it.
+ */
 async function refresh() {
-  clearTimeout(refreshTimer);
   try {
     const [storage, scenes, jobs] = await Promise.all([
       api("/v1/storage"),
@@ -147,16 +155,18 @@ async function refresh() {
       api("/v1/jobs?limit=50"),
     ]);
     showError(null);
+    followJobs(jobs);
     $("storage-body").replaceChildren(...present(storageSection(storage)));
     $("accuracy-body").replaceChildren(...present(accuracySection(scenes)));
     $("jobs-body").replaceChildren(...present(jobsSection(jobs)));
-    followJobs(jobs);
     $("updated").textContent = new Date().toLocaleTimeString();
     document.body.dataset.state = "ready";
   } catch (err) {
     showError(err);
     document.body.dataset.state = "error";
   }
+  // A job's end also refreshes, so two refreshes may overlap: keep only one timer.
+  clearTimeout(refreshTimer);
   refreshTimer = setTimeout(refresh, REFRESH_MS);
 }
 
@@ -377,23 +387,34 @@ function sceneRow({ scene, color }) {
   const version = `v${scene.current_version}` +
     (scene.latest_version > scene.current_version ? ` (latest v${scene.latest_version})` : "");
   const share = el("td", { class: "num within", "data-value": ev?.within_5cm_5deg },
-                   ev ? formatPercent(ev.within_5cm_5deg) : "–");
+                   finite(ev?.within_5cm_5deg, formatPercent));
   return el("tr", { "data-scene": scene.name },
     el("td", {}, swatch),
     el("td", {}, el("strong", {}, scene.name)),
     el("td", {}, version),
     el("td", {}, el("span", { class: `badge state-${scene.status}` }, scene.status)),
-    el("td", { class: "num" }, ev ? `${(100 * ev.median_translation_m).toFixed(1)} cm` : "–"),
-    el("td", { class: "num" }, ev ? `${ev.median_rotation_deg.toFixed(2)}°` : "–"),
+    el("td", { class: "num" }, formatMeters(ev?.median_translation_m)),
+    el("td", { class: "num" }, finite(ev?.median_rotation_deg, (deg) => `${deg.toFixed(2)}°`)),
     share,
-    el("td", { class: "num" }, ev ? String(ev.frames) : "–"));
+    el("td", { class: "num" }, ev ? frameCount(ev) : "–"));
 }
 
-/** Per-frame errors of a scene's evaluation, sorted, or null if it recorded none. */
+/** "25", or "25 (24 localized)" when the evaluation says some frames got no pose. */
+function frameCount(ev) {
+  const localized = ev.extra?.localized;
+  return typeof localized === "number" && localized < ev.frames
+    ? `${ev.frames} (${localized} localized)` : String(ev.frames);
+}
+
+/**
+ * Per-frame errors of a scene's evaluation, sorted, or null if it recorded none. A frame
+ * that got no pose has error null; it counts as never within any error (Infinity).
+ */
 function frameErrors(scene, key, scale) {
   const values = scene.current?.evaluation?.extra?.[key];
   if (!Array.isArray(values) || values.length === 0) return null;
-  return values.map((v) => v * scale).sort((a, b) => a - b);
+  return values.map((v) => (typeof v === "number" ? v * scale : Infinity))
+    .sort((a, b) => a - b);
 }
 
 /** The two cumulative error plots of the paper: share of frames with error <= x. */
@@ -411,7 +432,7 @@ function errorCurves(colored) {
   const missing = series.filter((s) => !(s.translation || s.rotation)).map((s) => s.scene.name);
   return [
     el("div", { class: "curves" },
-      curve("translation-curve", withErrors, "translation", "cm", THRESHOLD_CM,
+      curve("translation-curve", withErrors, "translation", " cm", THRESHOLD_CM,
             "translation error (cm)"),
       curve("rotation-curve", withErrors, "rotation", "°", THRESHOLD_DEG,
             "rotation error (degrees)")),
@@ -426,7 +447,10 @@ function errorCurves(colored) {
  * threshold), so one far outlier does not squash the rest; lines leave at the right edge.
  */
 function curve(id, series, key, unit, threshold, xTitle) {
-  const p95 = (errors) => errors[Math.min(errors.length - 1, Math.floor(0.95 * errors.length))];
+  const p95 = (errors) => {
+    const localized = errors.filter(Number.isFinite);
+    return localized[Math.floor(0.95 * (localized.length - 1))] ?? 0;
+  };
   const drawn = series.filter((s) => s[key]);
   const xRange = axisRange(Math.max(2 * threshold, ...drawn.map((s) => p95(s[key]))), 5);
   const c = chart(id, {
@@ -442,7 +466,7 @@ function curve(id, series, key, unit, threshold, xTitle) {
     svg("line", { class: "threshold", x1: scaleX(threshold), x2: scaleX(threshold),
                   y1: c.top, y2: c.bottom }),
     svg("text", { class: "threshold-label", x: scaleX(threshold) + 4, y: c.bottom - 6 },
-        `${threshold} ${unit}`),
+        `${threshold}${unit}`),
   );
   for (const s of drawn) {
     const errors = s[key];
@@ -454,9 +478,11 @@ function curve(id, series, key, unit, threshold, xTitle) {
       d += ` H${scaleX(e)} V${c.scaleY(share)}`;
     }
     d += ` H${scaleX(xRange.max)}`;
+    const localized = errors.filter(Number.isFinite).length;
     c.root.append(svg("path", {
-      class: "curve", d, stroke: s.color, "data-scene": s.scene.name, "data-frames": errors.length,
-    }, svg("title", {}, `${s.scene.name}: ${errors.length} frames`)));
+      class: "curve", d, stroke: s.color, "data-scene": s.scene.name,
+      "data-frames": errors.length, "data-localized": localized,
+    }, svg("title", {}, `${s.scene.name}: ${localized} of ${errors.length} frames localized`)));
   }
   const legend = el("div", { class: "legend" },
     drawn.map((s) => legendItem({ color: s.color }, s.scene.name)));
@@ -476,7 +502,7 @@ function jobsSection(jobs) {
   const head = el("tr", {}, ["Job", "State", "Progress", "Details", "Attempts", "Created"]
     .map((title) => el("th", {}, title)));
   const table = el("table", { id: "jobs-table" }, el("thead", {}, head),
-                   el("tbody", {}, jobs.map((job) => jobRow(job))));
+                   el("tbody", {}, jobs.map(jobRow)));
   const refused = [...liveStreams.values()].some((stream) => stream === null);
   return [table, refused && el("p", { class: "note" }, "Live updates were refused for some " +
     "jobs (reads may need a token, which EventSource cannot send); the list still refreshes " +
@@ -493,30 +519,37 @@ function jobFraction(job) {
   return typeof p.fraction === "number" ? Math.min(1, p.fraction) : null;
 }
 
-// Progress fields the worker reports that read better with a label and a unit, in the order
-// they are shown; other fields follow under their own names.
+// Progress fields the worker reports (server/src/jobs.rs) that read better with a label and a
+// unit, in the order they are shown; other fields follow under their own names.
 const PROGRESS_FIELDS = {
+  phase: ["", String],
+  evaluated: ["evaluated", (n, progress) => `${n} / ${progress.frames} frames`],
   loss: ["loss", formatValue],
-  heldout_error: ["held-out error", formatValue],
+  cell_error_m: ["cell error", formatMeters],
+  heldout_error_m: ["held-out error", formatMeters],
+  elapsed_s: ["elapsed", formatDuration],
   eta_s: ["ETA", formatDuration],
 };
+// Fields shown by the bar (or, for frames, with `evaluated`).
+const PROGRESS_HIDDEN = ["step", "max_steps", "fraction", "frames"];
 
-/** "loss 0.0312 · held-out error 0.0470 · ETA 1 min 35 s" from a progress report. */
+/** "training · loss 0.0312 · held-out error 4.7 cm · ETA 1 min 35 s" from a progress report. */
 function progressDetails(progress) {
   const known = Object.keys(PROGRESS_FIELDS);
   const rank = (name) => (known.includes(name) ? known.indexOf(name) : known.length);
   return Object.entries(progress)
-    .filter(([name]) => !["step", "max_steps", "fraction"].includes(name))
+    .filter(([name, value]) => value != null && !PROGRESS_HIDDEN.includes(name))
     .sort(([a], [b]) => rank(a) - rank(b))
     .map(([name, value]) => {
       const [label, format] = PROGRESS_FIELDS[name] ?? [name.replaceAll("_", " "), formatValue];
-      return `${label} ${format(value)}`;
+      return [label, format(value, progress)].filter(Boolean).join(" ");
     });
 }
 
-/** A job's table row; `live` marks a row redrawn from its event stream. */
-function jobRow(job, live = false) {
+/** A job's table row. */
+function jobRow(job) {
   const progress = job.progress ?? {};
+  const live = liveStreams.get(job.id) != null;
   const fraction = jobFraction(job);
   const bar = el("div", { class: "progress", "data-progress": fraction ?? "" },
                  el("div", { class: "progress-fill" }));
@@ -536,11 +569,11 @@ function jobRow(job, live = false) {
   const shortId = `…${job.id.slice(-8)}`;
   return el("tr", { id: `job-${job.id}`, "data-job": job.id, "data-state": job.state,
                     "data-live": live ? "true" : null },
-    el("td", {}, el("strong", {}, job.kind),
+    el("td", { class: "nowrap" }, el("strong", {}, job.kind),
        el("div", { class: "job-about" }, ...about.map((a) => `${a} · `),
           el("span", { class: "mono", title: job.id }, shortId))),
-    el("td", {}, el("span", { class: `badge state-${job.state}` }, job.state),
-       live && !isFinished(job.state) && el("span", { class: "live", title: "updated live" }, "live")),
+    el("td", { class: "nowrap" }, el("span", { class: `badge state-${job.state}` }, job.state),
+       live && el("span", { class: "live", title: "follows the job's event stream" }, "live")),
     el("td", { class: "progress-cell" }, bar, el("div", { class: "progress-text" }, progressText)),
     el("td", { class: job.error ? "details error" : "details" }, details.join(" · ") || "–"),
     el("td", { class: "num" }, `${job.attempts} / ${job.max_attempts}`),
@@ -548,6 +581,7 @@ function jobRow(job, live = false) {
 }
 
 // The event stream of each unfinished job, by job id; null once the server refused one.
+// Rows of jobs with a stream show a "live" mark.
 const liveStreams = new Map();
 
 /** Opens an event stream for each unfinished job that has none yet. */
@@ -574,7 +608,7 @@ function followJobs(jobs) {
 
 /** Redraws one job's row from the job JSON an event carried. */
 function updateJobRow(job) {
-  $(`job-${job.id}`)?.replaceWith(jobRow(job, true));
+  $(`job-${job.id}`)?.replaceWith(jobRow(job));
 }
 
 initTokenForm();

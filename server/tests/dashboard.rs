@@ -9,6 +9,7 @@ mod browser;
 
 use std::path::Path;
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use axum::body::Bytes;
 use ofvl_registry::{Evaluation, NewJob, NewScene, Registry};
@@ -19,6 +20,8 @@ use tempfile::TempDir;
 
 const MIB: usize = 1 << 20;
 const KIB: usize = 1 << 10;
+/// Well under the page's 10 s refresh: an update seen sooner came over the event stream.
+const BY_EVENT: Duration = Duration::from_secs(5);
 
 /// A running service and the temporary folder its catalogue and blobs live in.
 struct Service {
@@ -56,19 +59,32 @@ async fn start(access: AccessPolicy) -> Service {
     Service { url: format!("http://{addr}/"), registry, _dir: dir }
 }
 
-/// An evaluation with per-frame errors spread around the given medians (unsorted, as a
-/// worker may record them).
-fn evaluation(median_m: f64, median_deg: f64, within: f64, frames: usize) -> Evaluation {
-    let spread =
-        |median: f64, i: usize| median * (0.2 + 1.6 * ((i * 37) % frames) as f64 / frames as f64);
+/// An evaluation as the worker records it: per-frame errors spread around the given medians
+/// (unsorted), the last `failed` frames without a pose (error null).
+fn evaluation(
+    median_m: f64,
+    median_deg: f64,
+    within: f64,
+    frames: usize,
+    failed: usize,
+) -> Evaluation {
+    let errors = |median: f64| -> Vec<Option<f64>> {
+        (0..frames)
+            .map(|i| {
+                let spread = 0.2 + 1.6 * ((i * 37) % frames) as f64 / frames as f64;
+                (i < frames - failed).then_some(median * spread)
+            })
+            .collect()
+    };
     Evaluation {
         median_translation_m: median_m,
         median_rotation_deg: median_deg,
         within_5cm_5deg: within,
         frames: frames as i64,
         extra: json!({
-            "translation_errors_m": (0..frames).map(|i| spread(median_m, i)).collect::<Vec<_>>(),
-            "rotation_errors_deg": (0..frames).map(|i| spread(median_deg, i)).collect::<Vec<_>>(),
+            "localized": frames - failed,
+            "translation_errors_m": errors(median_m),
+            "rotation_errors_deg": errors(median_deg),
         }),
     }
 }
@@ -116,7 +132,7 @@ async fn dashboard_shows_storage_accuracy_and_live_jobs() {
         .await
         .unwrap();
     let add_scene = |name: &str, fill: u8, bytes: usize, eval: Evaluation| {
-        let scene = NewScene { name: name.into(), base_model_id: base.id.clone() };
+        let scene = NewScene { id: None, name: name.into(), base_model_id: base.id.clone() };
         async move {
             registry
                 .register_scene(&scene, Bytes::from(vec![fill; bytes]), 65_536, &eval)
@@ -124,8 +140,8 @@ async fn dashboard_shows_storage_accuracy_and_live_jobs() {
                 .unwrap()
         }
     };
-    add_scene("chess", 2, 256 * KIB, evaluation(0.021, 0.83, 0.85, 40)).await;
-    add_scene("heads", 3, 512 * KIB, evaluation(0.034, 1.9, 0.6, 25)).await;
+    add_scene("chess", 2, 256 * KIB, evaluation(0.021, 0.83, 0.85, 40, 0)).await;
+    add_scene("heads", 3, 512 * KIB, evaluation(0.034, 1.9, 0.6, 25, 1)).await;
     let catalogue = registry.catalogue();
     let new_job = |scene: &str| NewJob {
         kind: "fine_tune".into(),
@@ -135,10 +151,16 @@ async fn dashboard_shows_storage_accuracy_and_live_jobs() {
     let running = catalogue.enqueue_job(&new_job("office")).await.unwrap();
     let queued = catalogue.enqueue_job(&new_job("pumpkin")).await.unwrap();
     catalogue.claim_job("worker-1", None).await.unwrap().expect("a job to claim");
-    let progress = |step: i64| json!({ "step": step, "max_steps": 400, "loss": 0.0312, "heldout_error": 0.047, "eta_s": 95 });
+    // What the worker reports while training (see server/src/jobs.rs).
+    let progress = |step: i64| {
+        json!({
+            "phase": "training", "step": step, "max_steps": 400, "loss": 0.0312,
+            "cell_error_m": 0.12, "heldout_error_m": 0.047, "elapsed_s": 40.5, "eta_s": 95.2,
+        })
+    };
     catalogue.update_progress(&running.id, "worker-1", &progress(120)).await.unwrap();
 
-    // The running job's stream sends its progress at once; the row redrawn from it is live.
+    // Unfinished jobs are followed over their event streams: their rows are marked live.
     let mut page = browser::Browser::open(&service.url).await;
     let running_row = format!("document.getElementById('job-{}')", running.id);
     let dom = page.wait_for(&format!("{running_row}?.dataset.live === 'true'")).await;
@@ -153,13 +175,22 @@ async fn dashboard_shows_storage_accuracy_and_live_jobs() {
     assert_eq!(count(chart, r#"data-series="scene""#), 3, "{chart}");
     assert_eq!(count(chart, r#"data-series="separate""#), 1, "{chart}");
 
-    // Accuracy: a row per scene, and a curve per scene in each plot.
-    for (name, share, median) in [("chess", "85.0%", "2.1 cm"), ("heads", "60.0%", "3.4 cm")] {
+    // Accuracy: a row per scene, and a curve per scene in each plot; a frame without a pose
+    // counts in the curve's frames but never reaches it.
+    for (name, share, median, frames, localized) in [
+        ("chess", "85.0%", "2.1 cm", "40", 40),
+        ("heads", "60.0%", "3.4 cm", "25 (24 localized)", 24),
+    ] {
         let row = scene_row(&dom, name);
         assert!(row.contains(share) && row.contains(median), "{name}: {row}");
+        assert!(row.contains(&format!(">{frames}<")), "{name}: {row}");
         for plot in ["translation-curve", "rotation-curve"] {
             let svg = element(&dom, "svg", plot);
-            assert_eq!(count(svg, &format!(r#"data-scene="{name}""#)), 1, "{plot}: {svg}");
+            let curve = format!(
+                r#"data-scene="{name}" data-frames="{}" data-localized="{localized}""#,
+                frames.split(' ').next().unwrap()
+            );
+            assert_eq!(count(svg, &curve), 1, "{plot}: {svg}");
         }
     }
 
@@ -167,18 +198,23 @@ async fn dashboard_shows_storage_accuracy_and_live_jobs() {
     let row = element(&dom, "tr", &format!("job-{}", running.id));
     assert!(row.contains(r#"data-state="running""#), "{row}");
     assert!(row.contains(r#"data-progress="0.3""#) && row.contains("120 / 400 steps"), "{row}");
-    assert!(row.contains("loss 0.0312") && row.contains("ETA 1 min 35 s"), "{row}");
+    assert!(row.contains("training · loss 0.0312 · cell error 12.0 cm"), "{row}");
+    assert!(row.contains("held-out error 4.7 cm · elapsed 41 s · ETA 1 min 35 s"), "{row}");
     let row = element(&dom, "tr", &format!("job-{}", queued.id));
     assert!(row.contains("waiting for a worker"), "{row}");
 
     screenshot(&mut page, "live-jobs").await;
 
-    // Progress moves the bar without a reload.
+    // Progress moves the bar: over the event stream, far sooner than the page's periodic
+    // refresh (every 10 s) would.
+    let sent = Instant::now();
     catalogue.update_progress(&running.id, "worker-1", &progress(300)).await.unwrap();
     page.wait_for(&format!("{running_row}.querySelector('[data-progress=\"0.75\"]')")).await;
+    assert!(sent.elapsed() < BY_EVENT, "progress took {:?}: not by event", sent.elapsed());
 
     // The job ends with a new scene: its `done` event makes the page redraw everything.
-    add_scene("office", 4, 256 * KIB, evaluation(0.05, 1.2, 0.4, 10)).await;
+    let sent = Instant::now();
+    add_scene("office", 4, 256 * KIB, evaluation(0.05, 1.2, 0.4, 10, 0)).await;
     catalogue.complete_job(&running.id, "worker-1", &json!({ "scene": "office" })).await.unwrap();
     let dom = page.wait_for("document.querySelector('tr[data-scene=\"office\"]')").await;
     assert!(
@@ -186,6 +222,7 @@ async fn dashboard_shows_storage_accuracy_and_live_jobs() {
     );
     assert!(element(&dom, "div", "scene-count").contains(">3<"), "{dom}");
     assert!(scene_row(&dom, "office").contains("40.0%"), "{dom}");
+    assert!(sent.elapsed() < BY_EVENT, "the new scene took {:?}: not by event", sent.elapsed());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
