@@ -282,11 +282,7 @@ fn adding_a_scene_changes_no_other_blob() {
     );
     assert_eq!(shared_blob(&base).unwrap(), shared_before);
     for (s, before) in scenes_before.iter().enumerate() {
-        assert_eq!(
-            &scene_blob(&base, s, DType::F32).unwrap(),
-            before,
-            "scene {s} blob changed"
-        );
+        assert_eq!(&scene_blob(&base, s, DType::F32).unwrap(), before, "scene {s} blob changed");
     }
     // The new scene round-trips through its blob, and a fresh init works as well.
     let reloaded = roundtrip(&base);

@@ -76,7 +76,8 @@ fn score_gradient_sign_favours_the_better_weight() {
         let grads = loss.backward().unwrap();
         let selected = if score >= 0.5 { Key::scene(0, "c.w") } else { Key::shared("c.w") };
         let g = grads.get(store.get(&selected).unwrap().var.as_tensor()).unwrap().clone();
-        let gs = score_gradient(&[g], std::slice::from_ref(&near), std::slice::from_ref(&far)).unwrap();
+        let gs =
+            score_gradient(&[g], std::slice::from_ref(&near), std::slice::from_ref(&far)).unwrap();
         assert!(gs < 0.0, "score {score}: straight-through gradient {gs} should be negative");
         let mut opt = AdamW::new(AdamWConfig::default());
         let key = Key::shared("c.score");

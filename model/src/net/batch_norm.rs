@@ -1,9 +1,10 @@
 //! BatchNorm with per-scene running statistics and affine parameters that are shared,
 //! per scene or chosen by a score (the paper's EXP1/EXP3/EXP2).
 
-use candle_core::Tensor;
+use candle_core::{IndexOp, Tensor};
 
 use crate::Error;
+use crate::net::batch_norm_op::{batch_norm, batch_stats};
 use crate::net::params::{Init, Key, ParamStore, Role, Slot};
 use crate::net::shared_conv::{Placement, register};
 
@@ -90,22 +91,16 @@ impl BatchNorm {
         }
         let p = store.select(&self.slot, scene)?;
         let n = x.elem_count() / c;
-        let mean = x.mean_keepdim((0, 2, 3))?;
-        let centred = x.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim((0, 2, 3))?;
-        let inv = (var.clone() + EPS)?.sqrt()?.recip()?;
-        let y = centred
-            .broadcast_mul(&inv.broadcast_mul(&p[0].reshape(bshape)?)?)?
-            .broadcast_add(&p[1].reshape(bshape)?)?;
+        let stats = batch_stats(x)?;
+        let y = batch_norm(x, &stats, &p[0], &p[1], EPS)?;
+        let (mean, var) = (stats.i(0)?, stats.i(1)?);
         let running_mean =
             store.get(&Key::scene(scene, &self.mean)).ok_or_else(|| missing(&self.mean))?;
         let running_var =
             store.get(&Key::scene(scene, &self.var)).ok_or_else(|| missing(&self.var))?;
-        let unbiased = (var.detach().flatten_all()? * (n as f64 / (n.max(2) - 1) as f64))?;
+        let unbiased = (var * (n as f64 / (n.max(2) - 1) as f64))?;
         let m = running_mean.var.as_tensor();
-        running_mean
-            .var
-            .set(&((m * (1.0 - MOMENTUM))? + (mean.detach().flatten_all()? * MOMENTUM)?)?)?;
+        running_mean.var.set(&((m * (1.0 - MOMENTUM))? + (mean * MOMENTUM)?)?)?;
         let v = running_var.var.as_tensor();
         running_var.var.set(&((v * (1.0 - MOMENTUM))? + (unbiased * MOMENTUM)?)?)?;
         Ok(y)

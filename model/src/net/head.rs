@@ -7,6 +7,7 @@ use candle_core::Tensor;
 use crate::Error;
 use crate::net::block::ConvBn;
 use crate::net::config::NetConfig;
+use crate::net::conv::conv2d;
 use crate::net::params::{Init, Key, ParamStore, Role};
 use crate::net::shared_conv::Placement;
 
@@ -55,7 +56,7 @@ impl OutConv {
 
     fn forward(&self, store: &ParamStore, scene: usize, x: &Tensor) -> Result<Tensor, Error> {
         let (w, b) = self.weights(store, scene)?;
-        Ok(x.conv2d(&w, 0, 1, 1, 1)?.broadcast_add(&b.reshape((1, self.cout, 1, 1))?)?)
+        Ok(conv2d(x, &w, 1, 0)?.broadcast_add(&b.reshape((1, self.cout, 1, 1))?)?)
     }
 }
 

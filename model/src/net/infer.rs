@@ -6,6 +6,7 @@ use candle_core::{DType, Tensor};
 use crate::Error;
 use crate::net::block::ConvBn;
 use crate::net::config::NetConfig;
+use crate::net::conv::conv2d;
 use crate::net::head::sigma_from_logit;
 use crate::net::model::{MultiSceneNet, Prediction};
 use crate::net::params::{Key, ParamStore};
@@ -44,7 +45,7 @@ impl FoldedConv {
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor, Error> {
-        Ok(x.conv2d(&self.w, self.padding, self.stride, 1, 1)?.broadcast_add(&self.b)?)
+        Ok(conv2d(x, &self.w, self.stride, self.padding)?.broadcast_add(&self.b)?)
     }
 }
 

@@ -9,8 +9,10 @@
 
 pub mod backbone;
 pub mod batch_norm;
+pub mod batch_norm_op;
 pub mod block;
 pub mod config;
+pub mod conv;
 pub mod data;
 pub mod export;
 pub mod finetune;
@@ -18,6 +20,7 @@ pub mod gradnorm;
 pub mod head;
 pub mod infer;
 pub mod loss;
+pub mod matmul;
 pub mod model;
 pub mod optim;
 pub mod params;

@@ -11,6 +11,7 @@
 use candle_core::Tensor;
 
 use crate::Error;
+use crate::net::conv::conv2d;
 use crate::net::params::{Init, Key, ParamStore, Role, Slot};
 
 /// Where a layer's parameters live.
@@ -92,7 +93,7 @@ impl AdaptiveConv {
 
     pub fn forward(&self, store: &ParamStore, scene: usize, x: &Tensor) -> Result<Tensor, Error> {
         let w = store.select(&self.slot, scene)?;
-        Ok(x.conv2d(&w[0], self.padding, self.stride, 1, 1)?)
+        Ok(conv2d(x, &w[0], self.stride, self.padding)?)
     }
 
     pub fn stride(&self) -> usize {
