@@ -43,6 +43,8 @@ fn median_ms(mut f: impl FnMut(), runs: usize) -> f64 {
 }
 
 fn main() -> Result<(), ofvl_model::Error> {
+    // SAFETY: first statement of main, no other thread exists yet.
+    unsafe { ofvl_model::net::threads::single_threaded_elementwise() };
     let args: Vec<String> =
         std::env::args().skip(1).filter(|a| !a.starts_with("--bench")).collect();
     let train = args.iter().any(|a| a == "--train");

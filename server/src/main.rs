@@ -13,5 +13,7 @@ mod cli;
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> anyhow::Result<()> {
+    // SAFETY: first statement of main, no other thread exists yet.
+    unsafe { ofvl_model::net::threads::single_threaded_elementwise() };
     cli::Cli::parse().run()
 }

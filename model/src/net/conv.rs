@@ -15,6 +15,7 @@
 //! least as many images as threads run one image per thread with a sequential gemm; smaller
 //! ones (inference) run the images in turn with a parallel gemm.
 
+use std::cell::Cell;
 use std::ops::Range;
 
 use candle_core::backend::BackendStorage;
@@ -218,6 +219,21 @@ impl Geometry {
     }
 }
 
+thread_local! {
+    /// The im2col buffer of each thread, kept between calls: a fresh one per call faulted in
+    /// megabytes of zeroed pages every time.
+    static SCRATCH: Cell<Vec<f32>> = const { Cell::new(Vec::new()) };
+}
+
+/// Runs `f` with this thread's scratch buffer (taken out while in use, so a nested call,
+/// e.g. from a rayon job stolen inside `f`, gets a fresh one instead of a conflict).
+fn with_scratch<R>(f: impl FnOnce(&mut Vec<f32>) -> R) -> R {
+    let mut buf = SCRATCH.take();
+    let r = f(&mut buf);
+    SCRATCH.set(buf);
+    r
+}
+
 /// The contiguous f32 data of a storage.
 fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else { bail!("{op}: expected f32, got {:?}", s.dtype()) };
@@ -235,10 +251,9 @@ fn each_image(
     f: impl Fn(usize, &mut [f32], &mut Vec<f32>) + Sync,
 ) {
     if g.per_image() {
-        out.par_chunks_mut(chunk).enumerate().for_each_init(Vec::new, |col, (b, o)| f(b, o, col));
+        out.par_chunks_mut(chunk).enumerate().for_each(|(b, o)| with_scratch(|col| f(b, o, col)));
     } else {
-        let mut col = Vec::new();
-        out.chunks_mut(chunk).enumerate().for_each(|(b, o)| f(b, o, &mut col));
+        with_scratch(|col| out.chunks_mut(chunk).enumerate().for_each(|(b, o)| f(b, o, col)));
     }
 }
 
@@ -362,21 +377,20 @@ impl CustomOp2 for KernelGrad {
             (0..g.batch)
                 .into_par_iter()
                 .fold(
-                    || (vec![0f32; size], Vec::new()),
-                    |(mut dw, mut col), b| {
-                        image(b, &mut dw, &mut col);
-                        (dw, col)
+                    || vec![0f32; size],
+                    |mut dw, b| {
+                        with_scratch(|col| image(b, &mut dw, col));
+                        dw
                     },
                 )
-                .map(|(dw, _)| dw)
                 .reduce_with(|mut a, b| {
                     a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
                     a
                 })
                 .unwrap_or_else(|| vec![0f32; size])
         } else {
-            let (mut dw, mut col) = (vec![0f32; size], Vec::new());
-            (0..g.batch).for_each(|b| image(b, &mut dw, &mut col));
+            let mut dw = vec![0f32; size];
+            with_scratch(|col| (0..g.batch).for_each(|b| image(b, &mut dw, col)));
             dw
         };
         Ok((CpuStorage::F32(dw), Shape::from(self.kernel)))

@@ -27,6 +27,7 @@ pub mod params;
 pub mod schedule;
 pub mod se;
 pub mod shared_conv;
+pub mod threads;
 pub mod train;
 
 pub use config::{BlockKind, NetConfig, ParamCounts, Sharing};
