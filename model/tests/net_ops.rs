@@ -4,11 +4,13 @@
 //! input and kernel gradients, for kernels 1/3/5/7, strides 1/2, paddings 0..3, odd, even
 //! and mixed-parity sizes (candle's own backward fails on the mixed-parity stride-2 ones),
 //! batches below and above the thread count. The train-mode BatchNorm against the same
-//! normalisation composed from candle ops.
+//! normalisation composed from candle ops, the gated residual against a broadcast multiply,
+//! an add and a ReLU.
 
 use candle_core::{D, Device, IndexOp, Tensor, Var};
 use ofvl_model::net::batch_norm_op::{batch_norm, batch_stats};
 use ofvl_model::net::conv::conv2d;
+use ofvl_model::net::residual::gated_residual;
 
 /// (y, dx, dw) of y = conv(x, w) and L = sum(y * r), by the definition.
 fn direct(
@@ -168,16 +170,42 @@ fn batch_norm_matches_composed_ops() {
         assert_close(&stats.i(0).unwrap(), &values_f64(&mean), &format!("{what} mean"));
         assert_close(&stats.i(1).unwrap(), &values_f64(&var.mean(D::Minus1).unwrap()), &what);
 
-        let ours = batch_norm(&x, &stats, &gamma, &beta, 1e-5).unwrap();
-        let theirs = composed_bn(&x, &gamma, &beta, 1e-5);
-        assert_close(&ours, &values_f64(&theirs), &format!("{what} y"));
+        for relu in [false, true] {
+            let what = format!("{what} relu {relu}");
+            let ours = batch_norm(&x, &stats, &gamma, &beta, 1e-5, relu).unwrap();
+            let mut theirs = composed_bn(&x, &gamma, &beta, 1e-5);
+            if relu {
+                theirs = theirs.relu().unwrap();
+            }
+            assert_close(&ours, &values_f64(&theirs), &format!("{what} y"));
+            let g1 = (&ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = (&theirs * &r).unwrap().sum_all().unwrap().backward().unwrap();
+            let wanted = [(x.as_tensor(), "dx"), (&gamma, "dgamma"), (&beta, "dbeta")];
+            for (t, name) in wanted {
+                let want = values_f64(g2.get(t).unwrap());
+                assert_close(g1.get(t).unwrap(), &want, &format!("{what} {name}"));
+            }
+        }
+    }
+}
+
+#[test]
+fn gated_residual_matches_composed_ops() {
+    let d = Device::Cpu;
+    let var = |shape: (usize, usize, usize, usize)| {
+        Var::from_tensor(&Tensor::randn(0f32, 1.0, shape, &d).unwrap()).unwrap()
+    };
+    for (b, c, h, w) in [(2, 3, 5, 4), (4, 16, 2, 3)] {
+        let (y, gate, shortcut) = (var((b, c, h, w)), var((b, c, 1, 1)), var((b, c, h, w)));
+        let r = Tensor::randn(0f32, 1.0, (b, c, h, w), &d).unwrap();
+        let ours = gated_residual(&y, &gate, &shortcut).unwrap();
+        let theirs =
+            (y.broadcast_mul(&gate).unwrap() + shortcut.as_tensor()).unwrap().relu().unwrap();
+        assert_close(&ours, &values_f64(&theirs), "z");
         let g1 = (&ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
         let g2 = (&theirs * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        for (t, name) in
-            [(x.as_tensor(), "dx"), (gamma.as_tensor(), "dgamma"), (beta.as_tensor(), "dbeta")]
-        {
-            let want = values_f64(g2.get(t).unwrap());
-            assert_close(g1.get(t).unwrap(), &want, &format!("{what} {name}"));
+        for (t, name) in [(&y, "dy"), (&gate, "dgate"), (&shortcut, "dshortcut")] {
+            assert_close(g1.get(t).unwrap(), &values_f64(g2.get(t).unwrap()), name);
         }
     }
 }

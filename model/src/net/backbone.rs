@@ -67,7 +67,7 @@ impl Backbone {
         let mut y = x.clone();
         for unit in range {
             y = match unit {
-                0 => self.stem.forward(store, scene, &y, train)?.relu()?,
+                0 => self.stem.forward(store, scene, &y, train, true)?,
                 i => self.blocks[i - 1].forward(store, scene, &y, train)?,
             };
         }

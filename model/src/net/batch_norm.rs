@@ -73,26 +73,28 @@ impl BatchNorm {
     }
 
     /// In train mode, normalises with batch statistics and updates the scene's running
-    /// statistics in place (unbiased variance, momentum 0.1, as PyTorch).
+    /// statistics in place (unbiased variance, momentum 0.1, as PyTorch). A ReLU follows
+    /// when `relu` (fused into the normalisation in train mode).
     pub fn forward(
         &self,
         store: &ParamStore,
         scene: usize,
         x: &Tensor,
         train: bool,
+        relu: bool,
     ) -> Result<Tensor, Error> {
         let c = x.dim(1)?;
         let bshape = (1, c, 1, 1);
         if !train {
             let (scale, shift) = self.folded(store, scene)?;
-            return Ok(x
-                .broadcast_mul(&scale.reshape(bshape)?)?
-                .broadcast_add(&shift.reshape(bshape)?)?);
+            let y =
+                x.broadcast_mul(&scale.reshape(bshape)?)?.broadcast_add(&shift.reshape(bshape)?)?;
+            return Ok(if relu { y.relu()? } else { y });
         }
         let p = store.select(&self.slot, scene)?;
         let n = x.elem_count() / c;
         let stats = batch_stats(x)?;
-        let y = batch_norm(x, &stats, &p[0], &p[1], EPS)?;
+        let y = batch_norm(x, &stats, &p[0], &p[1], EPS, relu)?;
         let (mean, var) = (stats.i(0)?, stats.i(1)?);
         let running_mean =
             store.get(&Key::scene(scene, &self.mean)).ok_or_else(|| missing(&self.mean))?;

@@ -7,12 +7,15 @@
 //! [`batch_norm`] writes `y = (x - mean) inv gamma + beta`; its backward is the closed form
 //! (mean and variance depend on `x`):
 //! `dx = gamma inv (dy - mean(dy) - xhat mean(dy xhat))`, `dgamma = sum dy xhat`,
-//! `dbeta = sum dy`, with one pass for the two sums and one for `dx`.
+//! `dbeta = sum dy`, with one pass for the two sums and one for `dx`. A following ReLU can
+//! be fused in (one tensor fewer for candle's backward to allocate and accumulate).
 
-use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use candle_core::{IndexOp, bail};
 use rayon::prelude::*;
+
+use crate::net::cpu::{each_plane, planes, vector};
+use crate::net::relu_grad::relu_grad;
 
 /// Per-channel mean and biased variance of `x` [B, C, H, W], as a [2, C] tensor (no gradient).
 pub fn batch_stats(x: &Tensor) -> Result<Tensor> {
@@ -20,43 +23,24 @@ pub fn batch_stats(x: &Tensor) -> Result<Tensor> {
 }
 
 /// `(x - mean) / sqrt(var + eps) * gamma + beta` per channel, with `stats` from
-/// [`batch_stats`] of the same `x`; differentiable in `x`, `gamma` and `beta`.
+/// [`batch_stats`] of the same `x`, followed by a ReLU when `relu`; differentiable in `x`,
+/// `gamma` and `beta`.
 pub fn batch_norm(
     x: &Tensor,
     stats: &Tensor,
     gamma: &Tensor,
     beta: &Tensor,
     eps: f64,
+    relu: bool,
 ) -> Result<Tensor> {
     let mean = stats.i(0)?.to_vec1::<f32>()?;
     let var = stats.i(1)?.to_vec1::<f32>()?;
     let inv = var.iter().map(|v| (1.0 / (f64::from(*v) + eps).sqrt()) as f32).collect();
-    x.contiguous()?.apply_op3(&gamma.contiguous()?, &beta.contiguous()?, BatchNorm { mean, inv })
-}
-
-/// A contiguous f32 NCHW tensor as (data, batch, channels, plane size).
-fn planes<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<(&'a [f32], usize, usize, usize)> {
-    let CpuStorage::F32(v) = s else { bail!("{op}: expected f32, got {:?}", s.dtype()) };
-    let Some((start, end)) = l.contiguous_offsets() else {
-        bail!("{op}: expected a contiguous tensor")
-    };
-    let &[b, c, h, w] = l.dims() else { bail!("{op}: expected [B, C, H, W], got {:?}", l.dims()) };
-    Ok((&v[start..end], b, c, h * w))
-}
-
-fn vector<'a>(s: &'a CpuStorage, l: &Layout, len: usize, op: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else { bail!("{op}: expected f32, got {:?}", s.dtype()) };
-    match l.contiguous_offsets() {
-        Some((start, end)) if end - start == len => Ok(&v[start..end]),
-        _ => bail!("{op}: expected a contiguous vector of {len}, got {:?}", l.dims()),
-    }
-}
-
-/// Runs `f(plane index, plane)` over the (image, channel) planes of `out` in parallel, a
-/// few planes per task when they are small.
-fn each_plane(out: &mut [f32], hw: usize, f: impl Fn(usize, &mut [f32]) + Sync) {
-    let min = (16_384 / hw.max(1)).max(1);
-    out.par_chunks_mut(hw).with_min_len(min).enumerate().for_each(|(i, o)| f(i, o));
+    x.contiguous()?.apply_op3(
+        &gamma.contiguous()?,
+        &beta.contiguous()?,
+        BatchNorm { mean, inv, relu },
+    )
 }
 
 /// Per-channel sums over the batch: `f(channel, plane index)` gives one plane's part.
@@ -99,10 +83,11 @@ impl CustomOp1 for BatchStats {
     }
 }
 
-/// The normalisation with the batch statistics it was given.
+/// The normalisation with the batch statistics it was given, and an optional ReLU.
 struct BatchNorm {
     mean: Vec<f32>,
     inv: Vec<f32>,
+    relu: bool,
 }
 
 impl CustomOp3 for BatchNorm {
@@ -128,7 +113,8 @@ impl CustomOp3 for BatchNorm {
         each_plane(&mut y, hw, |i, y| {
             let ch = i % c;
             let (scale, m, b) = (self.inv[ch] * gamma[ch], self.mean[ch], beta[ch]);
-            y.iter_mut().zip(&x[i * hw..]).for_each(|(y, x)| *y = (x - m) * scale + b);
+            let lo = if self.relu { 0.0 } else { f32::NEG_INFINITY };
+            y.iter_mut().zip(&x[i * hw..]).for_each(|(y, x)| *y = ((x - m) * scale + b).max(lo));
         });
         Ok((CpuStorage::F32(y), xl.shape().clone()))
     }
@@ -138,10 +124,10 @@ impl CustomOp3 for BatchNorm {
         x: &Tensor,
         gamma: &Tensor,
         beta: &Tensor,
-        _y: &Tensor,
+        y: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let dy = dy.contiguous()?;
+        let dy = if self.relu { relu_grad(dy, y)? } else { dy.contiguous()? };
         let (mean, inv) = (self.mean.clone(), self.inv.clone());
         // [2, C]: sum dy, sum dy xhat.
         let sums = x.apply_op2_no_bwd(&dy, &GradSums { mean: mean.clone(), inv: inv.clone() })?;

@@ -6,6 +6,7 @@ use crate::Error;
 use crate::net::batch_norm::BatchNorm;
 use crate::net::config::{BlockKind, NetConfig, Sharing};
 use crate::net::params::ParamStore;
+use crate::net::residual::gated_residual;
 use crate::net::se::SqueezeExcite;
 use crate::net::shared_conv::{AdaptiveConv, Placement};
 
@@ -83,14 +84,16 @@ impl ConvBn {
         Ok(ConvBn { conv, bn })
     }
 
+    /// conv, BN and, when `relu`, a ReLU.
     pub fn forward(
         &self,
         store: &ParamStore,
         scene: usize,
         x: &Tensor,
         train: bool,
+        relu: bool,
     ) -> Result<Tensor, Error> {
-        self.bn.forward(store, scene, &self.conv.forward(store, scene, x)?, train)
+        self.bn.forward(store, scene, &self.conv.forward(store, scene, x)?, train, relu)
     }
 }
 
@@ -149,18 +152,15 @@ impl Block {
     ) -> Result<Tensor, Error> {
         let mut y = x.clone();
         for (i, cb) in self.branch.iter().enumerate() {
-            y = cb.forward(store, scene, &y, train)?;
-            if i + 1 < self.branch.len() {
-                y = y.relu()?;
-            }
-        }
-        if let Some(se) = &self.se {
-            y = se.forward(store, scene, &y)?;
+            y = cb.forward(store, scene, &y, train, i + 1 < self.branch.len())?;
         }
         let shortcut = match &self.downsample {
-            Some(ds) => ds.forward(store, scene, x, train)?,
+            Some(ds) => ds.forward(store, scene, x, train, false)?,
             None => x.clone(),
         };
-        Ok((y + shortcut)?.relu()?)
+        match &self.se {
+            Some(se) => Ok(gated_residual(&y, &se.gates(store, scene, &y)?, &shortcut)?),
+            None => Ok((y + shortcut)?.relu()?),
+        }
     }
 }

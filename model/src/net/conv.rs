@@ -18,10 +18,10 @@
 use std::cell::Cell;
 use std::ops::Range;
 
-use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor, bail};
 use rayon::prelude::*;
 
+use crate::net::cpu::contiguous;
 use crate::net::matmul::{Mat, Parallelism, matmul};
 
 /// `conv2d(x [B, Cin, H, W], w [Cout, Cin, kh, kw])` without bias, dilation 1, groups 1.
@@ -234,15 +234,6 @@ fn with_scratch<R>(f: impl FnOnce(&mut Vec<f32>) -> R) -> R {
     r
 }
 
-/// The contiguous f32 data of a storage.
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else { bail!("{op}: expected f32, got {:?}", s.dtype()) };
-    match l.contiguous_offsets() {
-        Some((start, end)) => Ok(&v[start..end]),
-        None => bail!("{op}: expected a contiguous tensor"),
-    }
-}
-
 /// Runs `f(image, out_chunk, scratch)` over the images, one per thread or in turn.
 fn each_image(
     g: &Geometry,
@@ -276,7 +267,7 @@ impl CustomOp2 for Conv2d {
         wl: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let g = Geometry::new(xl.dims(), wl.dims(), self.stride, self.padding)?;
-        let (x, w) = (f32_slice(xs, xl, self.name())?, f32_slice(ws, wl, self.name())?);
+        let (x, w) = (contiguous(xs, xl, self.name())?, contiguous(ws, wl, self.name())?);
         let mut y = vec![0f32; g.batch * g.out_image()];
         each_image(&g, &mut y, g.out_image(), |b, y, col| {
             g.forward_image(&x[b * g.in_image()..][..g.in_image()], w, y, col)
@@ -334,7 +325,7 @@ impl CustomOp2 for InputGrad {
         if (g.cout, g.oh, g.ow) != (cout, oh, ow) {
             bail!("{}: gradient {:?} does not fit kernel {:?}", self.name(), dyl.dims(), wl.dims())
         }
-        let (dy, w) = (f32_slice(dys, dyl, self.name())?, f32_slice(ws, wl, self.name())?);
+        let (dy, w) = (contiguous(dys, dyl, self.name())?, contiguous(ws, wl, self.name())?);
         let mut dx = vec![0f32; batch * g.in_image()];
         each_image(&g, &mut dx, g.in_image(), |b, dx, col| {
             g.input_grad_image(&dy[b * g.out_image()..][..g.out_image()], w, dx, col)
@@ -367,7 +358,7 @@ impl CustomOp2 for KernelGrad {
         if dyl.dims() != [g.batch, g.cout, g.oh, g.ow] {
             bail!("{}: gradient {:?} does not fit input {:?}", self.name(), dyl.dims(), xl.dims())
         }
-        let (x, dy) = (f32_slice(xs, xl, self.name())?, f32_slice(dys, dyl, self.name())?);
+        let (x, dy) = (contiguous(xs, xl, self.name())?, contiguous(dys, dyl, self.name())?);
         let size = g.cout * g.k();
         let image = |b: usize, dw: &mut [f32], col: &mut Vec<f32>| {
             let (xi, oi) = (g.in_image(), g.out_image());

@@ -107,11 +107,11 @@ impl Head {
     ) -> Result<HeadOutput, Error> {
         let mut y = x.clone();
         for cb in &self.trunk {
-            y = cb.forward(store, scene, &y, train)?.relu()?;
+            y = cb.forward(store, scene, &y, train, true)?;
         }
-        let c = self.coord_branch.forward(store, scene, &y, train)?.relu()?;
+        let c = self.coord_branch.forward(store, scene, &y, train, true)?;
         let coords = self.coord_out.forward(store, scene, &c)?;
-        let s = self.sigma_branch.forward(store, scene, &y, train)?.relu()?;
+        let s = self.sigma_branch.forward(store, scene, &y, train, true)?;
         let sigma = sigma_from_logit(&self.sigma_out.forward(store, scene, &s)?)?;
         Ok(HeadOutput { coords, sigma })
     }

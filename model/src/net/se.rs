@@ -50,10 +50,6 @@ impl SqueezeExcite {
         Ok(candle_nn::ops::sigmoid(&g)?.reshape((b, c, 1, 1))?)
     }
 
-    pub fn forward(&self, store: &ParamStore, scene: usize, x: &Tensor) -> Result<Tensor, Error> {
-        Ok(x.broadcast_mul(&self.gates(store, scene, x)?)?)
-    }
-
     pub fn name(&self) -> &str {
         &self.name
     }
