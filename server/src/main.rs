@@ -16,6 +16,8 @@ mod cli;
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> anyhow::Result<()> {
+    // SAFETY: first statement of main, no other thread exists yet.
+    unsafe { ofvl_model::net::threads::single_threaded_elementwise() };
     if let Ok(path) = std::env::var("OFVL_CONFIG") {
         cli::apply_config_file(std::path::Path::new(&path))?;
     }

@@ -9,8 +9,11 @@
 
 pub mod backbone;
 pub mod batch_norm;
+pub mod batch_norm_op;
 pub mod block;
 pub mod config;
+pub mod conv;
+pub mod cpu;
 pub mod data;
 pub mod export;
 pub mod finetune;
@@ -18,12 +21,16 @@ pub mod gradnorm;
 pub mod head;
 pub mod infer;
 pub mod loss;
+pub mod matmul;
 pub mod model;
 pub mod optim;
 pub mod params;
+pub mod relu_grad;
+pub mod residual;
 pub mod schedule;
 pub mod se;
 pub mod shared_conv;
+pub mod threads;
 pub mod train;
 
 pub use config::{BlockKind, NetConfig, ParamCounts, Sharing};
