@@ -10,15 +10,15 @@ use serde::{Deserialize, Serialize};
 
 use crate::Error;
 use crate::camera::Intrinsics;
-use crate::dataset::{Frame, STRIDE, network_image};
+use crate::dataset::{Augmentation, Frame, STRIDE, network_image};
 use crate::net::InferenceNet;
-use crate::pose::metrics::{PoseError, Summary, Threshold, pose_error, summarize};
+use crate::pose::metrics::{PoseError, Summary, Threshold, median, pose_error, summarize};
 use crate::pose::{Correspondences, PoseEstimate, RansacOptions, solve_pose};
 
 /// Where the time of one localization went, in milliseconds.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Timings {
-    pub preprocess: f64,
+    /// Resizing and the network.
     pub network: f64,
     pub solver: f64,
     pub total: f64,
@@ -30,6 +30,70 @@ pub struct Localization {
     pub timings_ms: Timings,
 }
 
+/// The network's output for one image: a scene coordinate and an uncertainty per cell of the
+/// stride-8 grid, with the intrinsics of the resized image those cells live in.
+#[derive(Debug, Clone)]
+pub struct CellPrediction {
+    pub intrinsics: Intrinsics,
+    pub rows: usize,
+    pub cols: usize,
+    /// Row-major, one per cell.
+    pub coords: Vec<[f32; 3]>,
+    pub sigma: Vec<f32>,
+}
+
+/// Runs the network on one image taken with `intrinsics` (of the image as given, any size).
+pub fn predict(
+    net: &InferenceNet,
+    rgb: &RgbImage,
+    intrinsics: &Intrinsics,
+) -> Result<CellPrediction, Error> {
+    intrinsics.validate()?;
+    let config = net.config();
+    let (width, height) = (config.input_width, config.input_height);
+    let image = network_image(rgb, intrinsics, width, height);
+    let input = Tensor::from_slice(&image.data, (1, 3, height, width), &Device::Cpu)?;
+    let prediction = net.forward(&input)?;
+    let coords = prediction.coords.squeeze(0)?.to_vec3::<f32>()?;
+    let sigma = prediction.sigma.squeeze(0)?.to_vec3::<f32>()?;
+    let (rows, cols) = (coords[0].len(), coords[0][0].len());
+    let mut cells = CellPrediction {
+        intrinsics: image.intrinsics,
+        rows,
+        cols,
+        coords: Vec::with_capacity(rows * cols),
+        sigma: Vec::with_capacity(rows * cols),
+    };
+    for y in 0..rows {
+        for x in 0..cols {
+            cells.coords.push([coords[0][y][x], coords[1][y][x], coords[2][y][x]]);
+            cells.sigma.push(sigma[0][y][x]);
+        }
+    }
+    Ok(cells)
+}
+
+/// Solves the camera pose from a prediction: cell (x, y) is the pixel (8x + 4, 8y + 4).
+pub fn solve(prediction: &CellPrediction, options: &RansacOptions) -> Result<PoseEstimate, Error> {
+    let n = prediction.coords.len();
+    let mut pixels = Vec::with_capacity(n);
+    let mut points = Vec::with_capacity(n);
+    let mut uncertainties = Vec::with_capacity(n);
+    let centre = |i: usize| (STRIDE * i + STRIDE / 2) as f64;
+    for (index, (point, sigma)) in prediction.coords.iter().zip(&prediction.sigma).enumerate() {
+        let point = point.map(f64::from);
+        let sigma = f64::from(*sigma);
+        if point.iter().all(|v| v.is_finite()) && sigma.is_finite() {
+            pixels.push([centre(index % prediction.cols), centre(index / prediction.cols)]);
+            points.push(point);
+            uncertainties.push(sigma);
+        }
+    }
+    let correspondences =
+        Correspondences { pixels: &pixels, points: &points, uncertainties: Some(&uncertainties) };
+    solve_pose(&correspondences, &prediction.intrinsics, options)
+}
+
 /// Localizes one image taken with `intrinsics` (of the image as given, any size).
 pub fn localize(
     net: &InferenceNet,
@@ -37,45 +101,16 @@ pub fn localize(
     intrinsics: &Intrinsics,
     options: &RansacOptions,
 ) -> Result<Localization, Error> {
-    intrinsics.validate()?;
     let start = Instant::now();
-    let config = net.config();
-    let (width, height) = (config.input_width, config.input_height);
-    let image = network_image(rgb, intrinsics, width, height);
-    let input = Tensor::from_slice(&image.data, (1, 3, height, width), &Device::Cpu)?;
-    let preprocessed = Instant::now();
-
-    let prediction = net.forward(&input)?;
-    let coords = prediction.coords.squeeze(0)?.to_vec3::<f32>()?;
-    let sigma = prediction.sigma.squeeze(0)?.to_vec3::<f32>()?;
+    let prediction = predict(net, rgb, intrinsics)?;
     let predicted = Instant::now();
-
-    let (rows, cols) = (coords[0].len(), coords[0][0].len());
-    let mut pixels = Vec::with_capacity(rows * cols);
-    let mut points = Vec::with_capacity(rows * cols);
-    let mut uncertainties = Vec::with_capacity(rows * cols);
-    for y in 0..rows {
-        for x in 0..cols {
-            let point = [coords[0][y][x], coords[1][y][x], coords[2][y][x]].map(f64::from);
-            let s = f64::from(sigma[0][y][x]);
-            if point.iter().all(|v| v.is_finite()) && s.is_finite() {
-                let centre = |i: usize| (STRIDE * i + STRIDE / 2) as f64;
-                pixels.push([centre(x), centre(y)]);
-                points.push(point);
-                uncertainties.push(s);
-            }
-        }
-    }
-    let correspondences =
-        Correspondences { pixels: &pixels, points: &points, uncertainties: Some(&uncertainties) };
-    let estimate = solve_pose(&correspondences, &image.intrinsics, options)?;
-    let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+    let estimate = solve(&prediction, options)?;
     let done = Instant::now();
+    let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
     Ok(Localization {
         estimate,
         timings_ms: Timings {
-            preprocess: ms(start, preprocessed),
-            network: ms(preprocessed, predicted),
+            network: ms(start, predicted),
             solver: ms(predicted, done),
             total: ms(start, done),
         },
@@ -89,6 +124,9 @@ pub struct FrameResult {
     /// `None` when the frame was not localized.
     pub error: Option<PoseError>,
     pub inliers: usize,
+    /// Median distance of the predicted scene coordinates from the ground truth over the
+    /// frame's valid cells (metres); `None` without depth.
+    pub median_cell_error_m: Option<f64>,
     pub time_ms: f64,
 }
 
@@ -109,18 +147,48 @@ pub fn evaluate(
 ) -> Result<Evaluation, Error> {
     let mut results = Vec::with_capacity(frames.len());
     for (index, frame) in frames.iter().enumerate() {
+        let started = Instant::now();
         let rgb = frame.load_color()?;
-        let localization = localize(net, &rgb, &frame.intrinsics, options)?;
-        let estimate = &localization.estimate;
+        let prediction = predict(net, &rgb, &frame.intrinsics)?;
+        let estimate = solve(&prediction, options)?;
+        let time_ms = started.elapsed().as_secs_f64() * 1e3;
         let result = FrameResult {
             frame: frame.color_path.display().to_string(),
             error: estimate.pose.as_ref().map(|p| pose_error(&p.isometry(), &frame.pose)),
             inliers: estimate.inliers,
-            time_ms: localization.timings_ms.total,
+            median_cell_error_m: cell_error(net, frame, &prediction)?,
+            time_ms,
         };
         on_frame(index, &result);
         results.push(result);
     }
     let errors: Vec<Option<PoseError>> = results.iter().map(|r| r.error).collect();
     Ok(Evaluation { summary: summarize(&errors, extra_thresholds), frames: results })
+}
+
+/// Median distance between predicted and ground-truth coordinates over the valid cells.
+fn cell_error(
+    net: &InferenceNet,
+    frame: &Frame,
+    prediction: &CellPrediction,
+) -> Result<Option<f64>, Error> {
+    if frame.depth_path.is_none() {
+        return Ok(None);
+    }
+    let config = net.config();
+    let truth =
+        frame.training_sample(config.input_width, config.input_height, &Augmentation::NONE)?;
+    let mut errors: Vec<f64> = truth
+        .coords
+        .coords
+        .iter()
+        .zip(&truth.coords.valid)
+        .zip(&prediction.coords)
+        .filter(|((_, valid), _)| **valid)
+        .map(|((t, _), p)| {
+            let d = [0, 1, 2].map(|i| f64::from(t[i] - p[i]));
+            (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+        })
+        .collect();
+    Ok((!errors.is_empty()).then(|| median(&mut errors)))
 }

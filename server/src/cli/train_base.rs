@@ -8,7 +8,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use ofvl_model::dataset::{AugmentationRanges, Dataset, Split};
 use ofvl_model::model_dir::{Manifest, ModelDir, SceneEntry};
 use ofvl_model::net::data::{FrameSource, mean_coordinate};
-use ofvl_model::net::{JointTrainer, MultiSceneNet, NetConfig, SampleSource, Sharing, TrainConfig};
+use ofvl_model::net::{
+    InferenceNet, JointTrainer, MultiSceneNet, NetConfig, SampleSource, Sharing, TrainConfig,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -56,6 +58,10 @@ pub struct TrainBaseArgs {
     /// Turn off geometric and photometric augmentation.
     #[arg(long)]
     no_augment: bool,
+    /// Test frames per scene localized at every checkpoint for the learning curve
+    /// (OUT/learning-curve.csv); 0 turns the evaluation off.
+    #[arg(long, default_value_t = 20)]
+    curve_frames: usize,
     /// Start afresh even if OUT holds a checkpoint.
     #[arg(long)]
     restart: bool,
@@ -120,17 +126,27 @@ pub fn run(args: &TrainBaseArgs) -> anyhow::Result<()> {
     let mut refs: Vec<&mut dyn SampleSource> =
         sources.iter_mut().map(|s| s as &mut dyn SampleSource).collect();
     let checkpoint_every = args.checkpoint_every.max(1);
+    let mut curve = LearningCurve::open(&dir, &scenes, args.curve_frames)?;
     let mut errors = Vec::new();
+    let mut window = Vec::new();
     while trainer.steps_done() < args.steps {
         let stats = trainer.step(&mut refs)?;
         let step = trainer.steps_done();
         bar.set_position(step as u64);
         let shown: Vec<String> = stats.mean_error.iter().map(|e| format!("{e:.2}")).collect();
         bar.set_message(format!("cell error (m) [{}] lr {:.1e}", shown.join(" "), stats.lr));
+        window.push(
+            stats.mean_error.iter().map(|&e| f64::from(e)).sum::<f64>()
+                / stats.mean_error.len().max(1) as f64,
+        );
         errors = stats.mean_error;
         if step % checkpoint_every == 0 || step == args.steps {
             trainer.save_checkpoint(&dir.checkpoint_path())?;
             dir.save(&trainer.net, &manifest(step))?;
+            let train_error = window.iter().sum::<f64>() / window.len().max(1) as f64;
+            window.clear();
+            let row = curve.record(&trainer.net, step, stats.lr, train_error)?;
+            bar.suspend(|| eprintln!("{row}"));
         }
     }
     bar.finish_and_clear();
@@ -166,5 +182,81 @@ fn train_config(args: &TrainBaseArgs) -> TrainConfig {
         penalty: !args.no_penalty,
         seed: args.seed,
         ..TrainConfig::default()
+    }
+}
+
+/// `OUT/learning-curve.csv`: at every checkpoint, the training cell error and, on a few test
+/// frames of every scene, the held-out median cell error and the share within 5 cm / 5 deg.
+/// Appended across resumed runs; the training time column keeps counting.
+struct LearningCurve {
+    path: PathBuf,
+    frames: Vec<Vec<ofvl_model::dataset::Frame>>,
+    started: std::time::Instant,
+    earlier_seconds: f64,
+}
+
+impl LearningCurve {
+    const HEADER: &str =
+        "step,train_seconds,lr,train_cell_error_m,test_cell_error_m,test_5cm5deg,shared_layers";
+
+    fn open(dir: &ModelDir, scenes: &[(String, PathBuf)], frames: usize) -> anyhow::Result<Self> {
+        let path = dir.root.join("learning-curve.csv");
+        let earlier_seconds = std::fs::read_to_string(&path)
+            .ok()
+            .and_then(|text| text.lines().last()?.split(',').nth(1)?.parse().ok())
+            .unwrap_or(0.0);
+        let frames = if frames == 0 {
+            Vec::new()
+        } else {
+            scenes
+                .iter()
+                .map(|(_, folder)| ofvl_model::new_scene::test_frames(folder, Some(frames)))
+                .collect::<Result<_, _>>()?
+        };
+        Ok(LearningCurve { path, frames, started: std::time::Instant::now(), earlier_seconds })
+    }
+
+    /// Evaluates and appends one row; returns it as a line for the log.
+    fn record(
+        &mut self,
+        net: &MultiSceneNet,
+        step: usize,
+        lr: f64,
+        train_error: f64,
+    ) -> anyhow::Result<String> {
+        let seconds = self.earlier_seconds + self.started.elapsed().as_secs_f64();
+        let (mut cell_errors, mut within, mut frames) = (Vec::new(), 0usize, 0usize);
+        for (scene, test) in self.frames.iter().enumerate() {
+            let inference = InferenceNet::new(net, scene, candle_core::DType::F32)?;
+            let evaluation = ofvl_model::localize::evaluate(
+                &inference,
+                test,
+                &ofvl_model::pose::RansacOptions::default(),
+                &[],
+                |_, _| {},
+            )?;
+            let five = evaluation.summary.within.first().map_or(0.0, |w| w.share);
+            within += (five * test.len() as f64).round() as usize;
+            frames += test.len();
+            cell_errors.extend(evaluation.frames.iter().filter_map(|f| f.median_cell_error_m));
+        }
+        let test_error = ofvl_model::pose::metrics::median(&mut cell_errors);
+        let share = if frames == 0 { 0.0 } else { within as f64 / frames as f64 };
+        let row = format!(
+            "{step},{seconds:.0},{lr:.3e},{train_error:.4},{test_error:.4},{share:.4},{:.3}",
+            net.shared_fraction()?
+        );
+        let new_file = !self.path.exists();
+        let mut text = if new_file { format!("{}\n", Self::HEADER) } else { String::new() };
+        text.push_str(&row);
+        text.push('\n');
+        use std::io::Write;
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&self.path)
+            .and_then(|mut f| f.write_all(text.as_bytes()))
+            .with_context(|| format!("writing {}", self.path.display()))?;
+        Ok(format!("learning curve: {row}"))
     }
 }

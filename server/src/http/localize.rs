@@ -40,7 +40,6 @@ pub struct IntrinsicsQuery {
 pub struct TimingsMs {
     decode: f64,
     queue: f64,
-    preprocess: f64,
     network: f64,
     solver: f64,
     total: f64,
@@ -165,7 +164,7 @@ async fn run(
         Verdict::Localized => None,
         Verdict::NotLocalized { reason } => Some(reason),
     };
-    let Timings { preprocess, network, solver, total } = localization.timings_ms;
+    let Timings { network, solver, total } = localization.timings_ms;
     Ok(LocalizeResponse {
         status: if pose.is_some() { "localized" } else { "not_localized" },
         scene_id: loaded.scene_id.clone(),
@@ -192,7 +191,6 @@ async fn run(
         timings_ms: TimingsMs {
             decode: query.decode_ms,
             queue: queue_ms,
-            preprocess,
             network,
             solver,
             total: query.decode_ms + queue_ms + total,
