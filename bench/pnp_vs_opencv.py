@@ -24,8 +24,8 @@ Our solver runs three times: ordered by them (PROSAC-style), ignoring them (unif
 sampling), and ignoring them on one thread (RAYON_NUM_THREADS=1).
 
     pip install opencv-python-headless numpy
-    CARGO_TARGET_DIR=/work/main/target cargo build --release -p ofvl-server
-    python3 bench/pnp_vs_opencv.py --ofvl /work/main/target/release/ofvl
+    cargo build --release -p ofvl-server
+    python3 bench/pnp_vs_opencv.py --ofvl target/release/ofvl
 """
 
 import argparse
