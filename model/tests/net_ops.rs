@@ -209,3 +209,26 @@ fn gated_residual_matches_composed_ops() {
         }
     }
 }
+
+#[test]
+fn gradients_do_not_depend_on_the_thread_count() {
+    let d = Device::Cpu;
+    let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (4, 24, 30, 20), &d).unwrap()).unwrap();
+    let kern = Var::from_tensor(&Tensor::randn(0f32, 1.0, (40, 24, 3, 3), &d).unwrap()).unwrap();
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            let y = conv2d(&x, &kern, 1, 1).unwrap();
+            let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            [values(&y), values(g.get(&x).unwrap()), values(g.get(&kern).unwrap())]
+        })
+    };
+    // 1 and 3 threads: one image per thread; 6 threads: images in turn, parallel gemm.
+    let one = run(1);
+    for threads in [3, 6] {
+        let other = run(threads);
+        for (a, b) in one.iter().zip(&other) {
+            assert!(a.iter().zip(b).all(|(a, b)| a.to_bits() == b.to_bits()), "{threads} threads");
+        }
+    }
+}

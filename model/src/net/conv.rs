@@ -191,7 +191,7 @@ impl Geometry {
         matmul(y, lhs, rhs, false, self.gemm_threads());
     }
 
-    /// `dw += dy col(x)^T` for one image.
+    /// `dw = dy col(x)^T` for one image.
     fn kernel_grad_image(&self, x: &[f32], dy: &[f32], dw: &mut [f32], col: &mut Vec<f32>) {
         let par = !self.per_image();
         let cols = if self.pointwise() {
@@ -202,7 +202,7 @@ impl Geometry {
         };
         let (k, p) = (self.k(), self.p());
         let (lhs, rhs) = (Mat::rows(dy, self.cout, p), Mat::rows(cols, k, p).t());
-        matmul(dw, lhs, rhs, true, self.gemm_threads());
+        matmul(dw, lhs, rhs, false, self.gemm_threads());
     }
 
     /// `dx += col2im(W^T dy)` for one image (`dx` starts zeroed).
@@ -364,26 +364,23 @@ impl CustomOp2 for KernelGrad {
             let (xi, oi) = (g.in_image(), g.out_image());
             g.kernel_grad_image(&x[b * xi..][..xi], &dy[b * oi..][..oi], dw, col)
         };
-        let dw = if g.per_image() {
-            (0..g.batch)
-                .into_par_iter()
-                .fold(
-                    || vec![0f32; size],
-                    |mut dw, b| {
-                        with_scratch(|col| image(b, &mut dw, col));
-                        dw
-                    },
-                )
-                .reduce_with(|mut a, b| {
-                    a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
-                    a
-                })
-                .unwrap_or_else(|| vec![0f32; size])
-        } else {
+        // One partial per image, summed in image order: the result does not depend on how
+        // the work was split between threads (exact checkpoint/resume relies on that).
+        let part = |b: usize| {
             let mut dw = vec![0f32; size];
-            with_scratch(|col| (0..g.batch).for_each(|b| image(b, &mut dw, col)));
+            with_scratch(|col| image(b, &mut dw, col));
             dw
         };
+        let parts: Vec<Vec<f32>> = if g.per_image() {
+            (0..g.batch).into_par_iter().map(part).collect()
+        } else {
+            (0..g.batch).map(part).collect()
+        };
+        let mut parts = parts.into_iter();
+        let mut dw = parts.next().unwrap_or_else(|| vec![0f32; size]);
+        for p in parts {
+            dw.iter_mut().zip(&p).for_each(|(a, b)| *a += b);
+        }
         Ok((CpuStorage::F32(dw), Shape::from(self.kernel)))
     }
 }
