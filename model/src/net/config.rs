@@ -192,8 +192,8 @@ impl NetConfig {
         self.widths.last().copied().unwrap_or(self.stem_channels) * self.block.expansion()
     }
 
-    /// Checks the configuration. Input sizes must be multiples of 8, so that every stride-2
-    /// conv sees even height and width (candle 0.11.1's conv2d backward fails otherwise).
+    /// Checks the configuration. Input sizes must be multiples of 8, so that the output grid
+    /// is exactly H/8 x W/8 (the ground-truth grid) and every stride-2 conv sees even sizes.
     pub fn validate(&self) -> Result<(), Error> {
         let bad = |m: String| Err(Error::InvalidInput(format!("network config: {m}")));
         let n = self.widths.len();

@@ -3,8 +3,9 @@
 //! candle 0.11.1 runs large element-wise ops on its own spinning "barrier pool" (workers =
 //! `CANDLE_NUM_THREADS` - 1), next to rayon's pool that runs gemm and this crate's ops. On
 //! 2 cores the two pools' waiting threads take turns stealing the core the other needs:
-//! measured on this machine's kind, a default-preset training step took 1.1-1.4 s with the
-//! pool and 0.7-0.8 s without it, the batch-1 forward 40-80 ms against 17-25 ms.
+//! measured on this machine's kind (busy, load 5-6), a default-preset joint training step
+//! took 0.70 s with the pool and 0.40 s without it, the batch-1 forward 39-49 ms against
+//! 10 ms.
 
 /// Sets `CANDLE_NUM_THREADS=1` (element-wise ops on the calling thread; gemm, convolutions
 /// and BatchNorm stay on rayon's pool) unless the caller's environment sets it.
