@@ -268,3 +268,35 @@ fn escaping_tar() -> Vec<u8> {
     tar.extend([0u8; 1024]);
     tar
 }
+
+/// Every path and method the OpenAPI document names is served (an unknown route answers
+/// "no route ..."), and an unknown route gets the JSON error shape.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn openapi_document_matches_the_routes() {
+    let service = start(Catalogue::Sqlite).await;
+    let spec: Value =
+        service.client.get(service.at("/openapi.json")).send().await.unwrap().json().await.unwrap();
+    let paths = spec["paths"].as_object().expect("paths");
+    assert!(paths.len() >= 14, "only {} paths documented", paths.len());
+    for (path, methods) in paths {
+        let concrete = path.replace("{id}", "no-such-id");
+        for method in methods.as_object().unwrap().keys() {
+            let method = reqwest::Method::from_bytes(method.to_uppercase().as_bytes()).unwrap();
+            let response = service
+                .client
+                .request(method.clone(), service.at(&concrete))
+                .bearer_auth(TOKEN)
+                .header("content-type", "application/json")
+                .body("{}")
+                .send()
+                .await
+                .unwrap();
+            assert_ne!(response.status(), StatusCode::METHOD_NOT_ALLOWED, "{method} {path}");
+            let body = response.text().await.unwrap();
+            assert!(!body.contains("no route"), "{method} {path} is documented but not served");
+        }
+    }
+    let (status, code) =
+        error_code(service.client.get(service.at("/v1/nothing-here")).send().await.unwrap()).await;
+    assert_eq!((status, code.as_str()), (StatusCode::NOT_FOUND, "not_found"));
+}

@@ -1,4 +1,4 @@
-//! The dashboard at `GET /`: one static page that draws storage growth, accuracy per scene and
+//! The dashboard at `GET /` (and the API description at `/openapi.json`): one static page that draws storage growth, accuracy per scene and
 //! the job queue from the JSON API in the browser (plain JS, inline SVG, no external network).
 //!
 //! The page and its assets are compiled into the binary and hold no data, so they are served
@@ -12,6 +12,9 @@ use axum::routing::get;
 const PAGE: &str = include_str!("../../assets/dashboard.html");
 const SCRIPT: &str = include_str!("../../assets/dashboard.js");
 const STYLE: &str = include_str!("../../assets/dashboard.css");
+/// The API description, written by hand next to the routes in `mod.rs`; a test checks that
+/// both name the same paths.
+pub const OPENAPI: &str = include_str!("../../assets/openapi.json");
 
 /// Everything the page may load: its own script, style and API; nothing from elsewhere.
 const CSP: &str = "default-src 'none'; script-src 'self'; style-src 'self'; connect-src 'self'; \
@@ -24,6 +27,7 @@ pub fn routes<S: Clone + Send + Sync + 'static>() -> Router<S> {
         .route("/", get(page))
         .route("/assets/dashboard.js", get(script))
         .route("/assets/dashboard.css", get(style))
+        .route("/openapi.json", get(openapi))
 }
 
 async fn page() -> impl IntoResponse {
@@ -32,6 +36,10 @@ async fn page() -> impl IntoResponse {
 
 async fn script() -> impl IntoResponse {
     asset("text/javascript; charset=utf-8", SCRIPT)
+}
+
+async fn openapi() -> impl IntoResponse {
+    ([(header::CONTENT_TYPE, "application/json")], OPENAPI)
 }
 
 async fn style() -> impl IntoResponse {

@@ -79,6 +79,9 @@ pub fn router(state: Arc<AppState>) -> Router {
         .layer(middleware::from_fn_with_state(state.clone(), require_token))
         // After the token guard, so the page loads without a token (it holds no data).
         .merge(dashboard::routes())
+        .fallback(|request: Request| async move {
+            ApiError::NotFound(format!("no route {} {}", request.method(), request.uri().path()))
+        })
         .layer(middleware::from_fn_with_state(state.clone(), record_latency))
         .layer(middleware::from_fn_with_state(state.clone(), guard_size_and_time))
         .with_state(state)
