@@ -300,3 +300,64 @@ async fn openapi_document_matches_the_routes() {
         error_code(service.client.get(service.at("/v1/nothing-here")).send().await.unwrap()).await;
     assert_eq!((status, code.as_str()), (StatusCode::NOT_FOUND, "not_found"));
 }
+
+/// A cancelled job (of an uploaded archive) stops, registers nothing and leaves no uploaded
+/// files behind.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn cancelled_job_leaves_nothing_behind() {
+    let service = start(Catalogue::Sqlite).await;
+    let scene = &fixture().scenes[1];
+    let mut archive = tar::Builder::new(Vec::new());
+    archive.append_dir_all("room", scene).unwrap();
+    let archive = archive.into_inner().unwrap();
+    let accepted: Value = service
+        .client
+        .post(service.at("/v1/scenes?name=never&max_steps=100000"))
+        .bearer_auth(TOKEN)
+        .header("content-type", "application/x-tar")
+        .body(archive)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let job_id = accepted["job_id"].as_str().expect("job_id");
+    let uploads = service.data_dir().join("uploads");
+    assert_eq!(std::fs::read_dir(&uploads).unwrap().count(), 1, "the upload is unpacked");
+    // Let the worker start training, then cancel.
+    for _ in 0..100 {
+        let job: Value = service
+            .client
+            .get(service.at(&format!("/v1/jobs/{job_id}")))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        if job["progress"]["step"].as_u64().is_some_and(|s| s > 0) {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+    let cancelled = service
+        .client
+        .delete(service.at(&format!("/v1/jobs/{job_id}")))
+        .bearer_auth(TOKEN)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(cancelled.status(), StatusCode::OK);
+    let job = service.wait_for_job(job_id).await;
+    assert_eq!(job["state"], "cancelled");
+    // Give the worker time to notice at its next heartbeat and stop.
+    tokio::time::sleep(std::time::Duration::from_secs(2)).await;
+    let missing = service.client.get(service.at("/v1/scenes/never")).send().await.unwrap();
+    assert_eq!(missing.status(), StatusCode::NOT_FOUND);
+    let scenes: Value =
+        service.client.get(service.at("/v1/scenes")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(scenes.as_array().unwrap().len(), 1, "only the base scene: {scenes}");
+    let left = std::fs::read_dir(&uploads).map(|d| d.count()).unwrap_or(0);
+    assert_eq!(left, 0, "uploads left behind");
+}

@@ -144,6 +144,11 @@ impl Service {
         }
     }
 
+    /// The service's data folder (catalogue, blobs, uploads).
+    pub fn data_dir(&self) -> &Path {
+        self._data.path()
+    }
+
     pub fn at(&self, path: &str) -> String {
         format!("{}{path}", self.url)
     }

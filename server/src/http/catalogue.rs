@@ -13,6 +13,7 @@ use ofvl_registry::{Job, Scene, SceneVersion, StorageReport};
 use serde::{Deserialize, Serialize};
 
 use super::{ApiError, AppState};
+use crate::jobs::FineTuneRequest;
 
 /// A scene as the API shows it: the catalogue row plus its serving version.
 #[derive(Serialize)]
@@ -115,11 +116,22 @@ pub async fn get_job(
     Ok(Json(state.registry.catalogue().job(&id).await?))
 }
 
+/// Cancels a job. A running job stops at its next training step and registers nothing; a job
+/// that never ran has its uploaded dataset removed here, since no worker will.
 pub async fn cancel_job(
     State(state): State<Arc<AppState>>,
     Path(id): Path<String>,
 ) -> Result<Json<Job>, ApiError> {
-    Ok(Json(state.registry.catalogue().cancel_job(&id).await?))
+    let job = state.registry.catalogue().cancel_job(&id).await?;
+    if job.started_at.is_none() {
+        let cleanup = serde_json::from_value::<FineTuneRequest>(job.payload.clone())
+            .ok()
+            .and_then(|request| request.cleanup);
+        if let Some(folder) = cleanup {
+            let _ = tokio::fs::remove_dir_all(folder).await;
+        }
+    }
+    Ok(Json(job))
 }
 
 /// How often the event stream looks at the job row. Workers may run in other processes, so
