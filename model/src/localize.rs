@@ -13,7 +13,29 @@ use crate::camera::Intrinsics;
 use crate::dataset::{Augmentation, Frame, STRIDE, network_image};
 use crate::net::InferenceNet;
 use crate::pose::metrics::{PoseError, Summary, Threshold, median, pose_error, summarize};
-use crate::pose::{Correspondences, PoseEstimate, RansacOptions, solve_pose};
+use crate::pose::{
+    Correspondences, NotLocalizedReason, PoseEstimate, RansacOptions, Verdict, solve_pose,
+};
+
+/// How a frame is localized from the network's output. The RANSAC defaults suit a dense grid
+/// of network predictions: a higher inlier ratio than for generic correspondence sets, and a
+/// limit on the network's own uncertainty over the inliers, so that a wrong but
+/// self-consistent coordinate map is reported as "not localized", not as a pose.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LocalizeOptions {
+    pub ransac: RansacOptions,
+    /// Largest median predicted sigma (metres) of the inliers for a pose to be trusted.
+    pub max_inlier_sigma_m: f64,
+}
+
+impl Default for LocalizeOptions {
+    fn default() -> Self {
+        LocalizeOptions {
+            ransac: RansacOptions { min_inlier_ratio: 0.2, ..RansacOptions::default() },
+            max_inlier_sigma_m: 0.25,
+        }
+    }
+}
 
 /// Where the time of one localization went, in milliseconds.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -74,7 +96,10 @@ pub fn predict(
 }
 
 /// Solves the camera pose from a prediction: cell (x, y) is the pixel (8x + 4, 8y + 4).
-pub fn solve(prediction: &CellPrediction, options: &RansacOptions) -> Result<PoseEstimate, Error> {
+pub fn solve(
+    prediction: &CellPrediction,
+    options: &LocalizeOptions,
+) -> Result<PoseEstimate, Error> {
     let n = prediction.coords.len();
     let mut pixels = Vec::with_capacity(n);
     let mut points = Vec::with_capacity(n);
@@ -91,7 +116,34 @@ pub fn solve(prediction: &CellPrediction, options: &RansacOptions) -> Result<Pos
     }
     let correspondences =
         Correspondences { pixels: &pixels, points: &points, uncertainties: Some(&uncertainties) };
-    solve_pose(&correspondences, &prediction.intrinsics, options)
+    let mut estimate = solve_pose(&correspondences, &prediction.intrinsics, &options.ransac)?;
+    if let Some(pose) = estimate.pose {
+        let world_to_camera = pose.isometry().inverse();
+        let threshold = options.ransac.inlier_threshold_px;
+        let k = prediction.intrinsics;
+        let mut inlier_sigmas: Vec<f64> = pixels
+            .iter()
+            .zip(&points)
+            .zip(&uncertainties)
+            .filter(|((pixel, point), _)| {
+                let p = world_to_camera * nalgebra::Point3::from(**point);
+                k.project(&p).is_some_and(|q| (q.x - pixel[0]).hypot(q.y - pixel[1]) <= threshold)
+            })
+            .map(|(_, sigma)| *sigma)
+            .collect();
+        let median_sigma_m =
+            if inlier_sigmas.is_empty() { f64::INFINITY } else { median(&mut inlier_sigmas) };
+        if median_sigma_m > options.max_inlier_sigma_m {
+            estimate.pose = None;
+            estimate.verdict = Verdict::NotLocalized {
+                reason: NotLocalizedReason::UncertainCoordinates {
+                    median_sigma_m,
+                    limit_m: options.max_inlier_sigma_m,
+                },
+            };
+        }
+    }
+    Ok(estimate)
 }
 
 /// Localizes one image taken with `intrinsics` (of the image as given, any size).
@@ -99,7 +151,7 @@ pub fn localize(
     net: &InferenceNet,
     rgb: &RgbImage,
     intrinsics: &Intrinsics,
-    options: &RansacOptions,
+    options: &LocalizeOptions,
 ) -> Result<Localization, Error> {
     let start = Instant::now();
     let prediction = predict(net, rgb, intrinsics)?;
@@ -141,7 +193,7 @@ pub struct Evaluation {
 pub fn evaluate(
     net: &InferenceNet,
     frames: &[Frame],
-    options: &RansacOptions,
+    options: &LocalizeOptions,
     extra_thresholds: &[Threshold],
     mut on_frame: impl FnMut(usize, &FrameResult),
 ) -> Result<Evaluation, Error> {

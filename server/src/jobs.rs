@@ -16,10 +16,9 @@ use std::time::{Duration, Instant};
 
 use bytes::Bytes;
 use candle_core::{DType, Device};
-use ofvl_model::localize::evaluate;
+use ofvl_model::localize::{LocalizeOptions, evaluate};
 use ofvl_model::net::{InferenceNet, SceneInit, export};
 use ofvl_model::new_scene::{NewSceneOptions, learn_scene, test_frames};
-use ofvl_model::pose::RansacOptions;
 use ofvl_registry::{Job, NewScene, Registry};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
@@ -276,7 +275,7 @@ fn train_and_evaluate(
     let frames = test_frames(&request.dataset, request.eval_frames).map_err(|e| e.to_string())?;
     let inference = InferenceNet::new(&net, report.scene, DType::F32).map_err(|e| e.to_string())?;
     let total = frames.len();
-    let evaluation = evaluate(&inference, &frames, &RansacOptions::default(), &[], |i, _| {
+    let evaluation = evaluate(&inference, &frames, &LocalizeOptions::default(), &[], |i, _| {
         *progress.lock().unwrap_or_else(|e| e.into_inner()) = Some(json!({
             "phase": "evaluating",
             "step": report.steps,

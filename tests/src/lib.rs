@@ -7,14 +7,13 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use candle_core::Device;
-use ofvl_model::localize::evaluate;
+use ofvl_model::localize::{LocalizeOptions, evaluate};
 use ofvl_model::model_dir::{Manifest, ModelDir, SceneEntry};
 use ofvl_model::net::data::{FrameSource, mean_coordinate};
 use ofvl_model::net::{
     InferenceNet, JointTrainer, MultiSceneNet, NetConfig, SampleSource, TrainConfig,
 };
 use ofvl_model::new_scene::test_frames;
-use ofvl_model::pose::RansacOptions;
 use ofvl_model::synth::{SynthConfig, write_dataset};
 use ofvl_registry::Registry;
 use ofvl_server::http::{self, AccessPolicy, AppState, Limits, Metrics, SceneIntake};
@@ -76,7 +75,7 @@ pub fn tiny_base_model(scene: &Path, out: &Path) {
     let inference = InferenceNet::new(&trainer.net, 0, candle_core::DType::F32).unwrap();
     let frames = test_frames(scene, Some(4)).unwrap();
     let evaluation =
-        evaluate(&inference, &frames, &RansacOptions::default(), &[], |_, _| {}).unwrap();
+        evaluate(&inference, &frames, &LocalizeOptions::default(), &[], |_, _| {}).unwrap();
     dir.write_evaluation("base-room", &evaluation).unwrap();
 }
 

@@ -69,6 +69,13 @@ pub enum NotLocalizedReason {
     IllConditioned {
         pose_std: Option<PoseStd>,
     },
+    /// The network itself doubts the scene coordinates the pose rests on: the median
+    /// predicted uncertainty of the inliers is above the limit (a self-consistent but wrong
+    /// coordinate map, e.g. from a repeated texture, can give many inliers).
+    UncertainCoordinates {
+        median_sigma_m: f64,
+        limit_m: f64,
+    },
 }
 
 impl fmt::Display for NotLocalizedReason {
@@ -92,6 +99,10 @@ impl fmt::Display for NotLocalizedReason {
             NotLocalizedReason::IllConditioned { pose_std: None } => {
                 write!(f, "ill-conditioned: singular normal equations")
             }
+            NotLocalizedReason::UncertainCoordinates { median_sigma_m, limit_m } => write!(
+                f,
+                "inlier coordinates uncertain: median sigma {median_sigma_m:.3} m, {limit_m:.3} m allowed"
+            ),
         }
     }
 }

@@ -5,11 +5,10 @@ use std::path::PathBuf;
 use anyhow::Context;
 use candle_core::{DType, Device};
 use indicatif::{ProgressBar, ProgressStyle};
-use ofvl_model::localize::evaluate;
+use ofvl_model::localize::{LocalizeOptions, evaluate};
 use ofvl_model::model_dir::ModelDir;
 use ofvl_model::net::InferenceNet;
 use ofvl_model::new_scene::test_frames;
-use ofvl_model::pose::RansacOptions;
 use ofvl_model::pose::metrics::Threshold;
 
 /// Localize the test split of a scene of BASE and report median errors and the share of
@@ -55,7 +54,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")?);
     let mut localized = 0;
     let evaluation =
-        evaluate(&net, &frames, &RansacOptions::default(), &args.within, |_, result| {
+        evaluate(&net, &frames, &LocalizeOptions::default(), &args.within, |_, result| {
             localized += usize::from(result.error.is_some());
             bar.inc(1);
             bar.set_message(format!("{localized} localized"));

@@ -231,7 +231,7 @@ impl LearningCurve {
             let evaluation = ofvl_model::localize::evaluate(
                 &inference,
                 test,
-                &ofvl_model::pose::RansacOptions::default(),
+                &ofvl_model::localize::LocalizeOptions::default(),
                 &[],
                 |_, _| {},
             )?;

@@ -17,8 +17,8 @@ use axum::http::header::CONTENT_TYPE;
 use bytes::Bytes;
 use image::{ImageFormat, ImageReader, RgbImage};
 use ofvl_model::camera::Intrinsics;
-use ofvl_model::localize::{Timings, localize};
-use ofvl_model::pose::{ErrorStats, NotLocalizedReason, RansacOptions, Verdict};
+use ofvl_model::localize::{LocalizeOptions, Timings, localize};
+use ofvl_model::pose::{ErrorStats, NotLocalizedReason, Verdict};
 use serde::{Deserialize, Serialize};
 
 use super::catalogue::resolve_scene;
@@ -147,7 +147,7 @@ async fn run(
         .await
         .map_err(|_| ApiError::Unavailable("shutting down".into()))?;
     let queue_ms = queued.elapsed().as_secs_f64() * 1e3;
-    let options = RansacOptions::default();
+    let options = LocalizeOptions::default();
     let net = loaded.clone();
     let (image, intrinsics) = (query.image, query.intrinsics);
     let localization =
