@@ -74,8 +74,11 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
             )
         })
         .collect();
+    let within_five = summary.within.first().map_or(0.0, |w| w.share);
+    let outside = summary.localized - (within_five * summary.frames as f64).round() as usize;
     println!(
-        "{name}: {} frames, {} localized, median {:.1} cm / {:.2} deg, {}",
+        "{name}: {} frames, {} localized ({outside} of them outside 5cm/5deg), median {:.1} cm / \
+         {:.2} deg, {}",
         summary.frames,
         summary.localized,
         summary.median_translation_m * 100.0,
