@@ -32,7 +32,7 @@ impl Default for LocalizeOptions {
     fn default() -> Self {
         LocalizeOptions {
             ransac: RansacOptions { min_inlier_ratio: 0.2, ..RansacOptions::default() },
-            max_inlier_sigma_m: 0.25,
+            max_inlier_sigma_m: 0.15,
         }
     }
 }
