@@ -58,15 +58,7 @@ async fn add_scene_and_localize(catalogue: Catalogue) {
     assert_eq!(job["state"], "succeeded", "job: {job}");
     assert_eq!(job["result"]["scene_id"], scene_id);
 
-    let detail: Value = service
-        .client
-        .get(service.at("/v1/scenes/new-room"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let detail: Value = service.get_json("/v1/scenes/new-room").await;
     assert_eq!(detail["id"], scene_id);
     assert_eq!(detail["versions"][0]["evaluation"]["frames"], 4);
 
@@ -110,8 +102,7 @@ async fn add_scene_and_localize(catalogue: Catalogue) {
         assert!(answer["timings_ms"]["total"].as_f64().unwrap() > 0.0);
     }
 
-    let storage: Value =
-        service.client.get(service.at("/v1/storage")).send().await.unwrap().json().await.unwrap();
+    let storage: Value = service.get_json("/v1/storage").await;
     assert_eq!(storage["scenes"].as_array().unwrap().len(), 2);
     assert!(storage["separate_bytes"].as_i64() > storage["stored_bytes"].as_i64());
 }
@@ -274,8 +265,7 @@ fn escaping_tar() -> Vec<u8> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn openapi_document_matches_the_routes() {
     let service = start(Catalogue::Sqlite).await;
-    let spec: Value =
-        service.client.get(service.at("/openapi.json")).send().await.unwrap().json().await.unwrap();
+    let spec: Value = service.get_json("/openapi.json").await;
     let paths = spec["paths"].as_object().expect("paths");
     assert!(paths.len() >= 14, "only {} paths documented", paths.len());
     for (path, methods) in paths {
@@ -327,15 +317,7 @@ async fn cancelled_job_leaves_nothing_behind() {
     assert_eq!(std::fs::read_dir(&uploads).unwrap().count(), 1, "the upload is unpacked");
     // Let the worker start training, then cancel.
     for _ in 0..100 {
-        let job: Value = service
-            .client
-            .get(service.at(&format!("/v1/jobs/{job_id}")))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let job: Value = service.get_json(&format!("/v1/jobs/{job_id}")).await;
         if job["progress"]["step"].as_u64().is_some_and(|s| s > 0) {
             break;
         }
@@ -355,8 +337,7 @@ async fn cancelled_job_leaves_nothing_behind() {
     tokio::time::sleep(std::time::Duration::from_secs(2)).await;
     let missing = service.client.get(service.at("/v1/scenes/never")).send().await.unwrap();
     assert_eq!(missing.status(), StatusCode::NOT_FOUND);
-    let scenes: Value =
-        service.client.get(service.at("/v1/scenes")).send().await.unwrap().json().await.unwrap();
+    let scenes: Value = service.get_json("/v1/scenes").await;
     assert_eq!(scenes.as_array().unwrap().len(), 1, "only the base scene: {scenes}");
     let left = std::fs::read_dir(&uploads).map(|d| d.count()).unwrap_or(0);
     assert_eq!(left, 0, "uploads left behind");

@@ -152,18 +152,16 @@ impl Service {
         format!("{}{path}", self.url)
     }
 
+    /// `GET path`, answered with JSON.
+    pub async fn get_json(&self, path: &str) -> serde_json::Value {
+        let response = self.client.get(self.at(path)).send().await.unwrap();
+        response.json().await.unwrap_or_else(|e| panic!("GET {path}: not JSON ({e})"))
+    }
+
     /// Polls a job until it ends (or 5 minutes pass) and returns its final JSON.
     pub async fn wait_for_job(&self, job_id: &str) -> serde_json::Value {
         for _ in 0..3000 {
-            let job: serde_json::Value = self
-                .client
-                .get(self.at(&format!("/v1/jobs/{job_id}")))
-                .send()
-                .await
-                .unwrap()
-                .json()
-                .await
-                .unwrap();
+            let job = self.get_json(&format!("/v1/jobs/{job_id}")).await;
             if matches!(job["state"].as_str(), Some("succeeded" | "failed" | "cancelled")) {
                 return job;
             }
