@@ -13,7 +13,6 @@ use std::time::Instant;
 
 use axum::Json;
 use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
-use axum::http::header::CONTENT_TYPE;
 use bytes::Bytes;
 use image::{ImageFormat, ImageReader, RgbImage};
 use ofvl_model::camera::Intrinsics;
@@ -22,7 +21,7 @@ use ofvl_model::pose::{ErrorStats, NotLocalizedReason, Verdict};
 use serde::{Deserialize, Serialize};
 
 use super::catalogue::resolve_scene;
-use super::{ApiError, AppState};
+use super::{ApiError, AppState, content_type};
 use crate::models::LoadedScene;
 
 /// Largest image side accepted; larger images are refused before decoding.
@@ -229,15 +228,6 @@ impl PartialIntrinsics {
             cy: self.cy.unwrap_or(f64::from(height) / 2.0),
         }
     }
-}
-
-fn content_type(request: &Request) -> String {
-    request
-        .headers()
-        .get(CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("")
-        .to_ascii_lowercase()
 }
 
 fn image_format(content_type: &str) -> Result<ImageFormat, ApiError> {

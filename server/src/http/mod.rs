@@ -87,6 +87,16 @@ pub fn router(state: Arc<AppState>) -> Router {
         .with_state(state)
 }
 
+/// The request's content type, lower-cased ("" when absent), for handlers that accept several.
+fn content_type(request: &Request) -> String {
+    request
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_ascii_lowercase()
+}
+
 /// Refuses requests that need the bearer token and lack it.
 async fn require_token(
     State(state): State<Arc<AppState>>,

@@ -11,12 +11,11 @@ use std::sync::Arc;
 use axum::Json;
 use axum::extract::{FromRequest, Query, Request, State};
 use axum::http::StatusCode;
-use axum::http::header::CONTENT_TYPE;
 use ofvl_model::dataset::{Dataset, Split};
 use ofvl_registry::NewJob;
 use serde::{Deserialize, Serialize};
 
-use super::{ApiError, AppState};
+use super::{ApiError, AppState, content_type};
 use crate::jobs::{FINE_TUNE, FineTuneRequest};
 
 /// Options a client may set on a new scene.
@@ -62,12 +61,7 @@ pub async fn create_scene(
     Query(query): Query<CreateOptions>,
     request: Request,
 ) -> Result<(StatusCode, Json<Accepted>), ApiError> {
-    let content_type = request
-        .headers()
-        .get(CONTENT_TYPE)
-        .and_then(|v| v.to_str().ok())
-        .unwrap_or("")
-        .to_ascii_lowercase();
+    let content_type = content_type(&request);
     if content_type.starts_with("application/json") {
         let Json(body) = Json::<CreateFromPath>::from_request(request, &state)
             .await
