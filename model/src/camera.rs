@@ -25,6 +25,24 @@ impl Intrinsics {
     /// The 7-Scenes colour camera at 640x480.
     pub const SEVEN_SCENES: Intrinsics = Intrinsics { fx: 525.0, fy: 525.0, cx: 320.0, cy: 240.0 };
 
+    /// Intrinsics of a `width` x `height` image from what a caller gave: fx defaults to the
+    /// 7-Scenes focal length scaled to the width, fy to fx, the principal point to the centre.
+    pub fn complete(
+        width: u32,
+        height: u32,
+        fx: Option<f64>,
+        fy: Option<f64>,
+        (cx, cy): (Option<f64>, Option<f64>),
+    ) -> Intrinsics {
+        let fx = fx.unwrap_or(Self::SEVEN_SCENES.fx * f64::from(width) / 640.0);
+        Intrinsics {
+            fx,
+            fy: fy.unwrap_or(fx),
+            cx: cx.unwrap_or(f64::from(width) / 2.0),
+            cy: cy.unwrap_or(f64::from(height) / 2.0),
+        }
+    }
+
     /// Checks that the focal lengths are positive and every value is finite.
     pub fn validate(&self) -> Result<(), Error> {
         let values = [self.fx, self.fy, self.cx, self.cy];

@@ -52,6 +52,55 @@ pub struct Localization {
     pub timings_ms: Timings,
 }
 
+/// A localization's answer as the service and the command line report it: a pose only when
+/// localized, else the reason.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PoseReport {
+    /// `localized` or `not_localized`.
+    pub status: &'static str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub camera_to_world: Option<[[f64; 4]; 4]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub quaternion_wxyz: Option<[f64; 4]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub translation: Option<[f64; 3]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<NotLocalizedReason>,
+    pub inliers: usize,
+    pub inlier_ratio: f64,
+    pub correspondences: usize,
+    pub reprojection_error_px: Option<crate::pose::ErrorStats>,
+}
+
+impl From<&PoseEstimate> for PoseReport {
+    fn from(estimate: &PoseEstimate) -> Self {
+        let pose = estimate.pose;
+        let reason = match &estimate.verdict {
+            Verdict::Localized => None,
+            Verdict::NotLocalized { reason } => Some(reason.clone()),
+        };
+        PoseReport {
+            status: if pose.is_some() { "localized" } else { "not_localized" },
+            camera_to_world: pose.map(|p| {
+                let (r, t) = (p.rotation, p.translation);
+                [
+                    [r[0][0], r[0][1], r[0][2], t[0]],
+                    [r[1][0], r[1][1], r[1][2], t[1]],
+                    [r[2][0], r[2][1], r[2][2], t[2]],
+                    [0.0, 0.0, 0.0, 1.0],
+                ]
+            }),
+            quaternion_wxyz: pose.map(|p| p.quaternion_wxyz),
+            translation: pose.map(|p| p.translation),
+            reason,
+            inliers: estimate.inliers,
+            inlier_ratio: estimate.inlier_ratio,
+            correspondences: estimate.correspondences,
+            reprojection_error_px: estimate.reprojection_error_px,
+        }
+    }
+}
+
 /// The network's output for one image: a scene coordinate and an uncertainty per cell of the
 /// stride-8 grid, with the intrinsics of the resized image those cells live in.
 #[derive(Debug, Clone)]

@@ -15,8 +15,13 @@ use rand_chacha::ChaCha8Rng;
 use crate::Error;
 use crate::dataset::{AugmentationRanges, Dataset, Split};
 use crate::net::data::{FrameSource, mean_coordinate};
-use crate::net::finetune::{FinetuneConfig, FinetuneProgress, FinetuneReport, add_scene};
+use crate::net::finetune::{
+    BufferConfig, FinetuneConfig, FinetuneEvent, FinetuneReport, add_scene,
+};
 use crate::net::{MultiSceneNet, SampleSource, SceneInit};
+
+/// The most augmented views of one training frame in a feature buffer.
+const MAX_VIEWS_PER_FRAME: usize = 8;
 
 /// Budgets and knobs of learning a scene.
 #[derive(Debug, Clone, PartialEq)]
@@ -28,18 +33,27 @@ pub struct NewSceneOptions {
     pub seed: u64,
     pub holdout_every: usize,
     pub eval_every: usize,
+    /// Train the head on a buffer of frozen features (see [`BufferConfig`]); `None`: train
+    /// the scene's backbone tensors and head on frames.
+    pub buffer: Option<BufferConfig>,
+    /// Report a checkpoint of the scene's tensors this often (see [`FinetuneEvent`]).
+    pub checkpoint_every: Option<Duration>,
 }
 
 impl Default for NewSceneOptions {
+    /// The head on a feature buffer: of the recipes measured (docs/network.md, "Adding a
+    /// scene"), the one that fits a new room best per minute on 2 cores.
     fn default() -> Self {
         NewSceneOptions {
-            max_steps: 2000,
+            max_steps: 20_000,
             max_time: None,
             batch_size: 4,
-            lr: 1e-3,
+            lr: 3e-3,
             seed: 0,
             holdout_every: 10,
-            eval_every: 100,
+            eval_every: 500,
+            buffer: Some(BufferConfig { views: 2048, ..BufferConfig::default() }),
+            checkpoint_every: None,
         }
     }
 }
@@ -52,7 +66,7 @@ pub fn learn_scene(
     init: SceneInit,
     dataset: &Path,
     options: &NewSceneOptions,
-    on_progress: impl FnMut(&FinetuneProgress) -> ControlFlow<()>,
+    on_progress: impl FnMut(FinetuneEvent) -> ControlFlow<()>,
 ) -> Result<FinetuneReport, Error> {
     if net.scenes().iter().any(|s| s == name) {
         return Err(Error::InvalidInput(format!("the model already has a scene {name:?}")));
@@ -76,6 +90,11 @@ pub fn learn_scene(
         (0..heldout.frames().len()).map(|i| heldout.sample_at(i)).collect::<Result<_, _>>()?;
     let mut source = FrameSource::new(train, size, Some(AugmentationRanges::default()), &device)?;
     let centre = mean_coordinate(&mut source, 16, &mut ChaCha8Rng::seed_from_u64(options.seed))?;
+    // Beyond a few augmented copies of each frame, more views add little but memory.
+    let buffer = options.buffer.map(|b| BufferConfig {
+        views: b.views.min(MAX_VIEWS_PER_FRAME * source.frames().len()),
+        ..b
+    });
     let config = FinetuneConfig {
         max_steps: options.max_steps,
         max_time: options.max_time,
@@ -83,6 +102,8 @@ pub fn learn_scene(
         lr: options.lr,
         eval_every: options.eval_every,
         seed: options.seed,
+        buffer,
+        checkpoint_every: options.checkpoint_every,
         ..FinetuneConfig::default()
     };
     add_scene(

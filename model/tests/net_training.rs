@@ -9,7 +9,10 @@ use net_common::Views;
 use ofvl_model::Error;
 use ofvl_model::net::data::{Batch, mean_coordinate};
 use ofvl_model::net::export::{load, scene_blob, shared_blob};
-use ofvl_model::net::finetune::{FinetuneConfig, add_scene, heldout_error};
+use ofvl_model::net::finetune::{
+    BufferConfig, FinetuneConfig, FinetuneEvent, add_scene, heldout_error,
+};
+use ofvl_model::net::params::Key;
 use ofvl_model::net::{
     InferenceNet, JointTrainer, MultiSceneNet, NetConfig, SceneInit, Sharing, TrainConfig,
 };
@@ -268,8 +271,10 @@ fn adding_a_scene_changes_no_other_blob() {
         &mut new,
         &heldout,
         &config,
-        |p| {
-            first_loss.get_or_insert(p.mean_error);
+        |event| {
+            if let FinetuneEvent::Step(p) = event {
+                first_loss.get_or_insert(p.mean_error);
+            }
             ControlFlow::Continue(())
         },
     )
@@ -304,5 +309,88 @@ fn adding_a_scene_changes_no_other_blob() {
     )
     .unwrap();
     assert_eq!(r.steps, 10);
+    assert_eq!(shared_blob(&base).unwrap(), shared_before);
+}
+
+/// Head-only training on a buffer of frozen features: the new scene's backbone tensors stay
+/// exactly the init scene's, its held-out error falls, no other blob changes.
+#[test]
+fn buffered_features_train_the_head_alone() {
+    let (net, _) = trained(Sharing::ScoredConvSceneBn, 40);
+    let mut base = roundtrip(&net);
+    let shared_before = shared_blob(&base).unwrap();
+    let scene_before = scene_blob(&base, 1, DType::F32).unwrap();
+    let mut new = Views::wall(H, W, 4, 3.0);
+    let heldout = Views::wall(H, W, 3, 3.0).0;
+    let centre = mean_coordinate(&mut new, 8, &mut ChaCha8Rng::seed_from_u64(9)).unwrap();
+    let config = FinetuneConfig {
+        max_steps: 400,
+        eval_every: 50,
+        patience: 0,
+        lr: 3e-3,
+        buffer: Some(BufferConfig { views: 24, cells_per_step: 256, share: 1.0 }),
+        checkpoint_every: Some(std::time::Duration::ZERO),
+        ..FinetuneConfig::default()
+    };
+    let (mut cached, mut first_error, mut checkpoints) = (0, None, 0);
+    let report = add_scene(
+        &mut base,
+        "c",
+        SceneInit::FromScene(1),
+        centre,
+        &mut new,
+        &heldout,
+        &config,
+        |e| {
+            match e {
+                FinetuneEvent::Caching { done, views } => {
+                    assert!(done > cached && done <= views);
+                    cached = done;
+                }
+                FinetuneEvent::Step(p) => {
+                    first_error.get_or_insert(p.mean_error);
+                }
+                FinetuneEvent::Checkpoint { scene, at, .. } => {
+                    assert_eq!((scene, at.on_buffer), (2, true));
+                    assert_eq!(at.steps, checkpoints + 1);
+                    checkpoints += 1;
+                }
+            }
+            ControlFlow::Continue(())
+        },
+    )
+    .unwrap();
+    assert_eq!((cached, report.steps, checkpoints), (24, 400, 400));
+    let best = report.best_heldout_error.unwrap();
+    let first = first_error.unwrap();
+    assert!(best < 0.5 * first, "held-out error {best} not below half the first batch's {first}");
+    for (key, p) in base.store.iter().filter(|(k, _)| k.scene == Some(2)) {
+        if key.name.starts_with("backbone.") {
+            let from = base.store.tensor(&Key::scene(1, &key.name)).unwrap();
+            assert_eq!(to_vec(p.var.as_tensor()), to_vec(&from), "{} changed", key.name);
+        }
+    }
+    assert_eq!(shared_blob(&base).unwrap(), shared_before);
+    assert_eq!(scene_blob(&base, 1, DType::F32).unwrap(), scene_before);
+    // With half the budget on the buffer, the second half trains the backbone on frames.
+    let buffer = BufferConfig { share: 0.5, ..config.buffer.unwrap() };
+    let two_phase =
+        FinetuneConfig { max_steps: 20, buffer: Some(buffer), checkpoint_every: None, ..config };
+    let r = add_scene(
+        &mut base,
+        "d",
+        SceneInit::FromScene(1),
+        centre,
+        &mut new,
+        &[],
+        &two_phase,
+        |_| ControlFlow::Continue(()),
+    )
+    .unwrap();
+    assert_eq!(r.steps, 20);
+    let stem = "backbone.stem.bn.gamma";
+    let (init, trained) = (Key::scene(1, stem), Key::scene(3, stem));
+    let value = |k: &Key| to_vec(&base.store.tensor(k).unwrap());
+    assert_ne!(value(&init), value(&trained), "the frame phase did not train the backbone");
     assert_eq!(shared_blob(&base).unwrap(), shared_before);
 }

@@ -28,9 +28,9 @@ mod registry;
 pub use blob::{BlobId, BlobInfo, BlobStore, StoredBlob};
 pub use catalogue::new_id;
 pub use catalogue::{
-    Backend, BaseModel, BaseModelStorage, BlobPin, Catalogue, Evaluation, Job, JobState,
-    LedgerEntry, LedgerEvent, NewBaseModel, NewJob, NewScene, NewSceneVersion, Scene, SceneStatus,
-    SceneStorage, SceneVersion, StaleJobs, StorageReport,
+    Backend, BaseModel, BaseModelStorage, BlobPin, Catalogue, Checkpoint, Evaluation, Job,
+    JobState, LedgerEntry, LedgerEvent, NewBaseModel, NewJob, NewScene, NewSceneVersion, Scene,
+    SceneStatus, SceneStorage, SceneVersion, StaleJobs, StorageReport,
 };
 pub use error::{Error, Result};
 pub use registry::{FaultHook, GcReport, RegisterStep, Registry};

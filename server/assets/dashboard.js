@@ -523,6 +523,7 @@ function jobFraction(job) {
 // unit, in the order they are shown; other fields follow under their own names.
 const PROGRESS_FIELDS = {
   phase: ["", String],
+  views: ["features of", (n, progress) => `${n} / ${progress.max_views} views`],
   evaluated: ["evaluated", (n, progress) => `${n} / ${progress.frames} frames`],
   loss: ["loss", formatValue],
   cell_error_m: ["cell error", formatMeters],
@@ -530,8 +531,8 @@ const PROGRESS_FIELDS = {
   elapsed_s: ["elapsed", formatDuration],
   eta_s: ["ETA", formatDuration],
 };
-// Fields shown by the bar (or, for frames, with `evaluated`).
-const PROGRESS_HIDDEN = ["step", "max_steps", "fraction", "frames"];
+// Fields shown by the bar (or, for frames and views, with `evaluated` and `views`).
+const PROGRESS_HIDDEN = ["step", "max_steps", "fraction", "frames", "max_views"];
 
 /** "training · loss 0.0312 · held-out error 4.7 cm · ETA 1 min 35 s" from a progress report. */
 function progressDetails(progress) {

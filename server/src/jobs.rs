@@ -7,6 +7,12 @@
 //! in one transaction and the job `succeeded`; or it `failed` with the error. A cancelled job
 //! (`DELETE /v1/jobs/{id}`) stops at the next step and registers nothing. A worker that dies
 //! stops heart-beating; any worker's reaper requeues the job (or fails it after its attempts).
+//!
+//! Every minute of training the worker saves a checkpoint (the scene's tensors as a blob, and
+//! how far training was) on the job row; the attempt that claims a requeued job resumes from
+//! it with what is left of the budget. The job's reference keeps the checkpoint from the
+//! garbage collector, which each worker runs now and then: once the job is over (done,
+//! failed or cancelled) its checkpoint is garbage and goes with the next collection.
 
 use std::ops::ControlFlow;
 use std::path::PathBuf;
@@ -17,7 +23,8 @@ use std::time::{Duration, Instant};
 use bytes::Bytes;
 use candle_core::{DType, Device};
 use ofvl_model::localize::{LocalizeOptions, evaluate};
-use ofvl_model::net::{InferenceNet, SceneInit, export};
+use ofvl_model::net::finetune::{BufferConfig, FinetuneEvent, FinetuneReport, ResumePoint};
+use ofvl_model::net::{InferenceNet, MultiSceneNet, SceneInit, export};
 use ofvl_model::new_scene::{NewSceneOptions, learn_scene, test_frames};
 use ofvl_registry::{Job, NewScene, Registry};
 use serde::{Deserialize, Serialize};
@@ -54,6 +61,13 @@ pub struct WorkerSettings {
     pub heartbeat: Duration,
     /// A running job whose heartbeat is older than this is requeued or failed.
     pub stale_after: Duration,
+    /// The CPU a job may take.
+    pub compute: ComputeBudget,
+    /// How often a running job saves a checkpoint that a later attempt resumes from.
+    pub checkpoint_every: Duration,
+    /// How often the worker collects garbage blobs (those older than an hour that nothing
+    /// references); `None`: never.
+    pub collect_garbage_every: Option<Duration>,
 }
 
 impl Default for WorkerSettings {
@@ -62,6 +76,58 @@ impl Default for WorkerSettings {
             poll: Duration::from_secs(1),
             heartbeat: Duration::from_secs(2),
             stale_after: Duration::from_secs(60),
+            compute: ComputeBudget::default(),
+            checkpoint_every: Duration::from_secs(60),
+            collect_garbage_every: Some(Duration::from_secs(3600)),
+        }
+    }
+}
+
+/// The CPU a fine-tune job may take: its own thread pool of `threads` threads, run at
+/// scheduler niceness `nice` (Linux, 0..=19; higher yields more). Beside the HTTP service a
+/// job gets part of the cores at a low priority, so localization keeps its latency while
+/// training soaks up what is left; a dedicated worker machine gives a job everything.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ComputeBudget {
+    pub threads: usize,
+    pub nice: i32,
+}
+
+impl Default for ComputeBudget {
+    /// Every core at normal priority (a dedicated worker).
+    fn default() -> Self {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        ComputeBudget { threads: cores, nice: 0 }
+    }
+}
+
+impl ComputeBudget {
+    /// Runs `work` on a pool of this budget's threads and priority. The pool's threads
+    /// exist for this call only, so their priority never leaks into the service's threads.
+    fn run<T: Send>(&self, work: impl FnOnce() -> T + Send) -> Result<T, String> {
+        let nice = self.nice;
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(self.threads.max(1))
+            .thread_name(|i| format!("ofvl-job-{i}"))
+            .start_handler(move |_| lower_thread_priority(nice))
+            .build()
+            .map_err(|e| format!("starting the job's threads: {e}"))?;
+        Ok(pool.install(work))
+    }
+}
+
+/// Sets the calling thread's niceness (Linux keeps it per thread). Best effort: a refused
+/// change (a container without the right) leaves the thread at normal priority.
+fn lower_thread_priority(nice: i32) {
+    #[cfg(target_os = "linux")]
+    if nice > 0 {
+        // SAFETY: plain system calls on the calling thread's own id; no memory is shared.
+        let result = unsafe {
+            let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+            libc::setpriority(libc::PRIO_PROCESS, tid, nice)
+        };
+        if result != 0 {
+            tracing::warn!(nice, "could not lower a job thread's priority");
         }
     }
 }
@@ -74,7 +140,14 @@ pub struct Worker {
 
 /// What the blocking part of a job hands back.
 enum Outcome {
-    Done { blob: Vec<u8>, params: i64, evaluation: ofvl_registry::Evaluation, summary: Value },
+    Done {
+        blob: Vec<u8>,
+        params: i64,
+        evaluation: ofvl_registry::Evaluation,
+        summary: Value,
+        /// The step of the checkpoint this attempt resumed from.
+        resumed_from_step: Option<usize>,
+    },
     Cancelled,
 }
 
@@ -86,7 +159,20 @@ impl Worker {
     /// Claims and runs jobs until `shutdown` turns true.
     pub async fn run(&self, shutdown: tokio::sync::watch::Receiver<bool>) {
         tracing::info!(worker = %self.id, "worker started");
+        let mut collected = Instant::now();
         while !*shutdown.borrow() {
+            if self.settings.collect_garbage_every.is_some_and(|every| collected.elapsed() >= every)
+            {
+                collected = Instant::now();
+                match self.registry.collect_garbage(Duration::from_secs(3600)).await {
+                    Ok(report) => tracing::info!(
+                        deleted = report.deleted.len(),
+                        freed_bytes = report.freed_bytes,
+                        "collected garbage blobs"
+                    ),
+                    Err(e) => tracing::warn!(error = %e, "collecting garbage failed"),
+                }
+            }
             let catalogue = self.registry.catalogue();
             if let Err(e) = catalogue.reap_stale_jobs(self.settings.stale_after).await {
                 tracing::warn!(error = %e, "reaping stale jobs failed");
@@ -127,7 +213,7 @@ impl Worker {
                 return;
             }
         };
-        let Outcome::Done { blob, params, evaluation, summary } = outcome else {
+        let Outcome::Done { blob, params, evaluation, summary, resumed_from_step } = outcome else {
             tracing::info!(job = %job.id, "fine-tune job cancelled");
             return;
         };
@@ -148,6 +234,7 @@ impl Worker {
                     "bytes": version.bytes,
                     "params": version.params,
                     "evaluation": summary,
+                    "resumed_from_step": resumed_from_step,
                 });
                 let _ = catalogue.complete_job(&job.id, &self.id, &result).await;
                 tracing::info!(job = %job.id, scene = %request.name, "scene registered");
@@ -190,13 +277,25 @@ impl Worker {
             }
             None => None,
         };
+        // An earlier attempt's checkpoint replaces the initial tensors and shortens the budget.
+        let (init, resume) = match self.checkpoint(job).await {
+            Some((bytes, at)) => {
+                tracing::info!(job = %job.id, steps = at.steps, "resuming from a checkpoint");
+                (Some((CHECKPOINT_SCENE.to_owned(), bytes)), Some(at))
+            }
+            None => (init, None),
+        };
 
-        let cancel = Arc::new(AtomicBool::new(false));
-        let progress = Arc::new(Mutex::new(None::<Value>));
+        let link = Arc::new(JobLink::default());
         let blocking = {
-            let (cancel, progress, request) = (cancel.clone(), progress.clone(), request.clone());
+            let (link, request) = (link.clone(), request.clone());
+            let compute = self.settings.compute;
+            let checkpoint_every = self.settings.checkpoint_every;
             tokio::task::spawn_blocking(move || {
-                train_and_evaluate(&shared, init, &request, &cancel, &progress)
+                compute.run(|| {
+                    let run = Run { request: &request, resume, checkpoint_every, link: &link };
+                    run.train_and_evaluate(&shared, init)
+                })?
             })
         };
         tokio::pin!(blocking);
@@ -210,82 +309,228 @@ impl Worker {
                 _ = tokio::time::sleep(self.settings.heartbeat) => {
                     if catalogue.heartbeat(&job.id, &self.id).await.is_err() {
                         // The job is no longer ours: cancelled, or reaped as stale.
-                        cancel.store(true, Ordering::Relaxed);
+                        link.cancel.store(true, Ordering::Relaxed);
                     }
-                    let current = progress.lock().unwrap_or_else(|e| e.into_inner()).clone();
+                    let current = lock(&link.progress).clone();
                     if let Some(current) = current.filter(|c| last_sent.as_ref() != Some(c)) {
                         let _ = catalogue.update_progress(&job.id, &self.id, &current).await;
                         last_sent = Some(current);
+                    }
+                    let checkpoint = lock(&link.checkpoint).take();
+                    if let Some((blob, at)) = checkpoint {
+                        self.save_checkpoint(job, blob, &at).await;
                     }
                 }
             }
         }
     }
+
+    /// The job's checkpoint from an earlier attempt, if it has a usable one.
+    async fn checkpoint(&self, job: &Job) -> Option<(Bytes, ResumePoint)> {
+        let checkpoint = job.checkpoint.as_ref()?;
+        let at: ResumePoint = match serde_json::from_value(checkpoint.meta.clone()) {
+            Ok(at) => at,
+            Err(e) => {
+                tracing::warn!(job = %job.id, error = %e, "ignoring an unreadable checkpoint");
+                return None;
+            }
+        };
+        match self.registry.blobs().get(&checkpoint.blob_id).await {
+            Ok(bytes) => Some((bytes, at)),
+            Err(e) => {
+                tracing::warn!(job = %job.id, error = %e, "ignoring a checkpoint that won't load");
+                None
+            }
+        }
+    }
+
+    /// Stores a checkpoint and records it on the job; a failure only costs the checkpoint.
+    async fn save_checkpoint(&self, job: &Job, blob: Vec<u8>, at: &ResumePoint) {
+        let meta = serde_json::to_value(at).expect("a resume point serializes");
+        let saved = match self.registry.store_blob(Bytes::from(blob)).await {
+            Ok(pin) => {
+                self.registry.catalogue().save_checkpoint(&job.id, &self.id, &pin, &meta).await
+            }
+            Err(e) => Err(e),
+        };
+        if let Err(e) = saved {
+            tracing::warn!(job = %job.id, error = %e, "saving a checkpoint failed");
+        }
+    }
 }
 
-/// The blocking part: fine-tune, export the scene blob, evaluate on the test split.
-fn train_and_evaluate(
-    shared: &[u8],
-    init: Option<(String, Bytes)>,
-    request: &FineTuneRequest,
-    cancel: &AtomicBool,
-    progress: &Mutex<Option<Value>>,
-) -> Result<Outcome, String> {
-    let origin = std::path::Path::new("<registry>");
-    let scenes: Vec<(&str, &[u8], &std::path::Path)> =
-        init.iter().map(|(name, bytes)| (name.as_str(), bytes.as_ref(), origin)).collect();
-    let mut net =
-        export::load((shared, origin), &scenes, &Device::Cpu).map_err(|e| e.to_string())?;
-    let init =
-        if scenes.is_empty() { SceneInit::Fresh { seed: 0 } } else { SceneInit::FromScene(0) };
-    let options = NewSceneOptions {
-        max_steps: request.max_steps,
-        max_time: request.max_minutes.map(|m| Duration::from_secs_f64(m * 60.0)),
-        ..NewSceneOptions::default()
-    };
-    let started = Instant::now();
-    let mut heldout_error = None;
-    let report = learn_scene(&mut net, &request.name, init, &request.dataset, &options, |p| {
-        heldout_error = p.heldout_error.or(heldout_error);
-        let elapsed = started.elapsed().as_secs_f64();
-        let eta = elapsed / p.step as f64 * (p.max_steps - p.step) as f64;
-        let eta = request.max_minutes.map_or(eta, |m| eta.min(m * 60.0 - elapsed).max(0.0));
-        *progress.lock().unwrap_or_else(|e| e.into_inner()) = Some(json!({
-            "phase": "training",
-            "step": p.step,
-            "max_steps": p.max_steps,
-            "loss": p.loss,
-            "cell_error_m": p.mean_error,
-            "heldout_error_m": heldout_error,
-            "elapsed_s": elapsed,
-            "eta_s": eta,
-        }));
-        if cancel.load(Ordering::Relaxed) {
+/// The name a checkpoint's tensors load under, as the scene a resumed job starts from.
+const CHECKPOINT_SCENE: &str = "checkpoint";
+
+/// What a job's training thread and its async task share.
+#[derive(Default)]
+struct JobLink {
+    /// Set by the task to stop training (cancelled, or the job is no longer ours).
+    cancel: AtomicBool,
+    /// The latest progress report, for the job row.
+    progress: Mutex<Option<Value>>,
+    /// A checkpoint waiting to be stored: the scene blob and how far training was.
+    checkpoint: Mutex<Option<(Vec<u8>, ResumePoint)>>,
+}
+
+fn lock<T>(mutex: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    mutex.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// One attempt at a fine-tune job, on the training thread.
+struct Run<'a> {
+    request: &'a FineTuneRequest,
+    /// Where an earlier attempt's checkpoint left off (totals over all attempts).
+    resume: Option<ResumePoint>,
+    checkpoint_every: Duration,
+    link: &'a JobLink,
+}
+
+impl Run<'_> {
+    /// The blocking part: fine-tune, export the scene blob, evaluate on the test split.
+    fn train_and_evaluate(
+        &self,
+        shared: &[u8],
+        init: Option<(String, Bytes)>,
+    ) -> Result<Outcome, String> {
+        let request = self.request;
+        let origin = std::path::Path::new("<registry>");
+        let scenes: Vec<(&str, &[u8], &std::path::Path)> =
+            init.iter().map(|(name, bytes)| (name.as_str(), bytes.as_ref(), origin)).collect();
+        let mut net =
+            export::load((shared, origin), &scenes, &Device::Cpu).map_err(|e| e.to_string())?;
+        let init =
+            if scenes.is_empty() { SceneInit::Fresh { seed: 0 } } else { SceneInit::FromScene(0) };
+        let options = self.options();
+        let started = Instant::now();
+        let (steps_before, seconds_before) =
+            self.resume.map_or((0, 0.0), |at| (at.steps, at.elapsed_s));
+        let mut heldout_error = None;
+        let report =
+            learn_scene(&mut net, &request.name, init, &request.dataset, &options, |event| {
+                let elapsed = seconds_before + started.elapsed().as_secs_f64();
+                let p = match event {
+                    FinetuneEvent::Caching { done, views } => {
+                        *lock(&self.link.progress) = Some(json!({
+                            "phase": "caching",
+                            "views": done,
+                            "max_views": views,
+                            "elapsed_s": elapsed,
+                        }));
+                        return self.flow();
+                    }
+                    FinetuneEvent::Checkpoint { net, scene, at } => {
+                        match export::scene_blob(net, scene, DType::F32) {
+                            Ok(blob) => *lock(&self.link.checkpoint) = Some((blob, self.total(at))),
+                            Err(e) => tracing::warn!(error = %e, "exporting a checkpoint failed"),
+                        }
+                        return self.flow();
+                    }
+                    FinetuneEvent::Step(p) => p,
+                };
+                heldout_error = p.heldout_error.or(heldout_error);
+                let step = steps_before + p.step;
+                let eta = elapsed / step as f64 * request.max_steps.saturating_sub(step) as f64;
+                let eta = request.max_minutes.map_or(eta, |m| eta.min(m * 60.0 - elapsed).max(0.0));
+                *lock(&self.link.progress) = Some(json!({
+                    "phase": "training",
+                    "step": step,
+                    "max_steps": request.max_steps,
+                    "loss": p.loss,
+                    "cell_error_m": p.mean_error,
+                    "heldout_error_m": heldout_error,
+                    "elapsed_s": elapsed,
+                    "eta_s": eta,
+                }));
+                self.flow()
+            })
+            .map_err(|e| e.to_string())?;
+        if self.link.cancel.load(Ordering::Relaxed) {
+            return Ok(Outcome::Cancelled);
+        }
+        self.evaluate(&net, report)
+    }
+
+    fn flow(&self) -> ControlFlow<()> {
+        if self.link.cancel.load(Ordering::Relaxed) {
             ControlFlow::Break(())
         } else {
             ControlFlow::Continue(())
         }
-    })
-    .map_err(|e| e.to_string())?;
-    if cancel.load(Ordering::Relaxed) {
-        return Ok(Outcome::Cancelled);
     }
-    let blob = export::scene_blob(&net, report.scene, DType::F32).map_err(|e| e.to_string())?;
-    let params = export::parameter_count(&blob, origin).map_err(|e| e.to_string())? as i64;
-    let frames = test_frames(&request.dataset, request.eval_frames).map_err(|e| e.to_string())?;
-    let inference = InferenceNet::new(&net, report.scene, DType::F32).map_err(|e| e.to_string())?;
-    let total = frames.len();
-    let evaluation = evaluate(&inference, &frames, &LocalizeOptions::default(), &[], |i, _| {
-        *progress.lock().unwrap_or_else(|e| e.into_inner()) = Some(json!({
-            "phase": "evaluating",
-            "step": report.steps,
-            "max_steps": request.max_steps,
-            "heldout_error_m": report.best_heldout_error,
-            "evaluated": i + 1,
-            "frames": total,
-        }));
-    })
-    .map_err(|e| e.to_string())?;
-    let summary = serde_json::to_value(&evaluation.summary).expect("summary serializes");
-    Ok(Outcome::Done { blob, params, evaluation: registry_evaluation(&evaluation), summary })
+
+    /// The request's budgets, less what earlier attempts used; a resumed attempt goes on
+    /// with the rest of the feature-buffer phase, or on frames if that phase was over.
+    fn options(&self) -> NewSceneOptions {
+        let defaults = NewSceneOptions::default();
+        let request = self.request;
+        let Some(done) = self.resume else {
+            return NewSceneOptions {
+                max_steps: request.max_steps,
+                max_time: request.max_minutes.map(|m| Duration::from_secs_f64(m * 60.0)),
+                checkpoint_every: Some(self.checkpoint_every),
+                ..defaults
+            };
+        };
+        let left = (1.0 - done.budget_used).max(1e-6);
+        let buffer = defaults.buffer.filter(|_| done.on_buffer).map(|b| BufferConfig {
+            share: ((b.share - done.budget_used) / left).clamp(0.0, 1.0),
+            ..b
+        });
+        NewSceneOptions {
+            max_steps: request.max_steps.saturating_sub(done.steps).max(1),
+            max_time: request
+                .max_minutes
+                .map(|m| Duration::from_secs_f64((m * 60.0 - done.elapsed_s).max(1.0))),
+            buffer,
+            checkpoint_every: Some(self.checkpoint_every),
+            ..defaults
+        }
+    }
+
+    /// A point of this attempt as totals over every attempt.
+    fn total(&self, at: ResumePoint) -> ResumePoint {
+        match self.resume {
+            None => at,
+            Some(done) => ResumePoint {
+                steps: done.steps + at.steps,
+                elapsed_s: done.elapsed_s + at.elapsed_s,
+                budget_used: done.budget_used + at.budget_used * (1.0 - done.budget_used),
+                on_buffer: at.on_buffer,
+            },
+        }
+    }
+
+    /// Exports the trained scene and evaluates it on the test split.
+    fn evaluate(&self, net: &MultiSceneNet, report: FinetuneReport) -> Result<Outcome, String> {
+        let request = self.request;
+        let origin = std::path::Path::new("<registry>");
+        let blob = export::scene_blob(net, report.scene, DType::F32).map_err(|e| e.to_string())?;
+        let params = export::parameter_count(&blob, origin).map_err(|e| e.to_string())? as i64;
+        let frames =
+            test_frames(&request.dataset, request.eval_frames).map_err(|e| e.to_string())?;
+        let inference =
+            InferenceNet::new(net, report.scene, DType::F32).map_err(|e| e.to_string())?;
+        let total = frames.len();
+        let steps = self.resume.map_or(0, |at| at.steps) + report.steps;
+        let evaluation = evaluate(&inference, &frames, &LocalizeOptions::default(), &[], |i, _| {
+            *lock(&self.link.progress) = Some(json!({
+                "phase": "evaluating",
+                "step": steps,
+                "max_steps": request.max_steps,
+                "heldout_error_m": report.best_heldout_error,
+                "evaluated": i + 1,
+                "frames": total,
+            }));
+        })
+        .map_err(|e| e.to_string())?;
+        let summary = serde_json::to_value(&evaluation.summary).expect("summary serializes");
+        Ok(Outcome::Done {
+            blob,
+            params,
+            evaluation: registry_evaluation(&evaluation),
+            summary,
+            resumed_from_step: self.resume.map(|at| at.steps),
+        })
+    }
 }

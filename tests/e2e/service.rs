@@ -3,8 +3,10 @@
 
 use std::path::PathBuf;
 use std::sync::OnceLock;
+use std::time::Duration;
 
 use ofvl_e2e::{Catalogue, Service, TOKEN, tiny_base_model, tiny_scenes};
+use ofvl_server::jobs::Worker;
 use reqwest::StatusCode;
 use serde_json::{Value, json};
 
@@ -341,4 +343,59 @@ async fn cancelled_job_leaves_nothing_behind() {
     assert_eq!(scenes.as_array().unwrap().len(), 1, "only the base scene: {scenes}");
     let left = std::fs::read_dir(&uploads).map(|d| d.count()).unwrap_or(0);
     assert_eq!(left, 0, "uploads left behind");
+}
+
+/// A worker that dies mid-job leaves a checkpoint; once the job is requeued, the next worker
+/// resumes from it with the rest of the budget, and the checkpoint goes with the job.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn interrupted_job_resumes_from_its_checkpoint() {
+    let fixture = fixture();
+    let root = fixture.scenes[0].parent().unwrap();
+    let service = Service::start_with(Catalogue::Sqlite, &fixture.model, root, None).await;
+    let path = fixture.scenes[1].display().to_string();
+    let accepted: Value = service
+        .client
+        .post(service.at("/v1/scenes"))
+        .bearer_auth(TOKEN)
+        .json(&json!({ "name": "resumed", "path": path, "max_steps": 400 }))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let job_id = accepted["job_id"].as_str().expect("job_id").to_owned();
+    let catalogue = service.registry.catalogue().clone();
+
+    // The first worker trains until it has saved a checkpoint, then dies.
+    let (_stop, stopped) = tokio::sync::watch::channel(false);
+    let first = Worker::new(service.registry.clone(), "dies", Service::worker_settings());
+    let first = tokio::spawn(async move { first.run(stopped).await });
+    let mut checkpoint = None;
+    for _ in 0..600 {
+        checkpoint = catalogue.job(&job_id).await.unwrap().checkpoint;
+        if checkpoint.is_some() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    first.abort();
+    let checkpoint = checkpoint.expect("a checkpoint within 60 s");
+    let saved_steps = checkpoint.meta["steps"].as_u64().expect("checkpoint steps");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let reaped = catalogue.reap_stale_jobs(Duration::from_millis(250)).await.unwrap();
+    assert_eq!(reaped.requeued, [job_id.clone()]);
+
+    let (_stop, stopped) = tokio::sync::watch::channel(false);
+    let second = Worker::new(service.registry.clone(), "resumes", Service::worker_settings());
+    tokio::spawn(async move { second.run(stopped).await });
+    let job = service.wait_for_job(&job_id).await;
+    assert_eq!((job["state"].as_str(), job["attempts"].as_i64()), (Some("succeeded"), Some(2)));
+    let resumed = job["result"]["resumed_from_step"].as_u64().expect("resumed_from_step");
+    assert!(resumed >= saved_steps, "resumed from step {resumed}, saved {saved_steps}");
+    // The job is over: its checkpoints are garbage (the scene's own blob stays).
+    let collected = service.registry.collect_garbage(Duration::ZERO).await.unwrap();
+    assert!(!collected.deleted.is_empty(), "{collected:?}");
+    let scene: Value = service.get_json("/v1/scenes/resumed").await;
+    assert_eq!(scene["name"], "resumed", "{scene}");
 }

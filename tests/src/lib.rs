@@ -94,6 +94,26 @@ impl Service {
     /// Starts the service with one in-process worker over a fresh catalogue, with the model
     /// folder `model` imported as its base model.
     pub async fn start(catalogue: Catalogue, model: &Path, scene_root: &Path) -> Service {
+        Service::start_with(catalogue, model, scene_root, Some(Service::worker_settings())).await
+    }
+
+    /// A test worker's pace: quick polls, heartbeats and checkpoints.
+    pub fn worker_settings() -> WorkerSettings {
+        WorkerSettings {
+            poll: Duration::from_millis(100),
+            heartbeat: Duration::from_millis(200),
+            checkpoint_every: Duration::from_millis(300),
+            ..WorkerSettings::default()
+        }
+    }
+
+    /// Like [`Service::start`], with an in-process worker of these settings, or none.
+    pub async fn start_with(
+        catalogue: Catalogue,
+        model: &Path,
+        scene_root: &Path,
+        worker: Option<WorkerSettings>,
+    ) -> Service {
         let data = tempfile::tempdir().unwrap();
         let database_url = match catalogue {
             Catalogue::Sqlite => format!("sqlite://{}", data.path().join("catalogue.db").display()),
@@ -119,16 +139,10 @@ impl Service {
             registry: registry.clone(),
         });
         let (stop, stopped) = tokio::sync::watch::channel(false);
-        let worker = Worker::new(
-            registry.clone(),
-            "test-worker",
-            WorkerSettings {
-                poll: Duration::from_millis(100),
-                heartbeat: Duration::from_millis(200),
-                ..WorkerSettings::default()
-            },
-        );
-        tokio::spawn(async move { worker.run(stopped).await });
+        if let Some(settings) = worker {
+            let worker = Worker::new(registry.clone(), "test-worker", settings);
+            tokio::spawn(async move { worker.run(stopped).await });
+        }
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let url = format!("http://{}", listener.local_addr().unwrap());
         let router = http::router(state);

@@ -5,8 +5,10 @@
 //! usual choice: the shared blob keeps no w for s >= lambda layers, see
 //! [`crate::net::export`]) or fresh ([`SceneInit::Fresh`]). The first `frozen_units`
 //! backbone units (stem = 0, then each block) can be kept as initialised and run in eval
-//! mode: their output is then a fixed function of the image, the hook for computing frozen
-//! features once and training only the tail on them.
+//! mode: their output is then a fixed function of the image. With a [`BufferConfig`] the
+//! whole backbone is frozen, its features are computed once per augmented view
+//! ([`FeatureBuffer`]) and only the head trains, on thousands of cells from many views per
+//! step (ACE's recipe; `docs/network.md` has the measurements).
 
 use std::ops::ControlFlow;
 use std::time::{Duration, Instant};
@@ -18,11 +20,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::Error;
 use crate::net::data::{Batch, Sample, SampleSource};
+use crate::net::feature_buffer::FeatureBuffer;
 use crate::net::loss::coord_loss;
 use crate::net::model::{MultiSceneNet, SceneInit};
 use crate::net::optim::{AdamW, AdamWConfig};
 use crate::net::params::{Key, Role};
-use crate::net::schedule::CosineSchedule;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FinetuneConfig {
@@ -40,7 +42,30 @@ pub struct FinetuneConfig {
     pub patience: usize,
     /// Backbone units kept as initialised (0: train every scene tensor).
     pub frozen_units: usize,
+    /// Report a [`FinetuneEvent::Checkpoint`] this often (`None`: never).
+    pub checkpoint_every: Option<Duration>,
+    /// First train the head alone on a buffer of frozen features (the whole backbone frozen),
+    /// then, for the rest of the budget, on frames; `None`: train on frames throughout.
+    pub buffer: Option<BufferConfig>,
     pub seed: u64,
+}
+
+/// The feature buffer of [`FinetuneConfig::buffer`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BufferConfig {
+    /// Augmented views whose features fill the buffer.
+    pub views: usize,
+    /// Cells per training step.
+    pub cells_per_step: usize,
+    /// Share of the budget (steps or time) spent training the head on the buffer; the rest
+    /// trains every scene tensor on frames, starting from that head (1: the buffer only).
+    pub share: f64,
+}
+
+impl Default for BufferConfig {
+    fn default() -> Self {
+        BufferConfig { views: 1024, cells_per_step: 4096, share: 1.0 }
+    }
 }
 
 impl Default for FinetuneConfig {
@@ -56,9 +81,35 @@ impl Default for FinetuneConfig {
             eval_every: 100,
             patience: 5,
             frozen_units: 0,
+            buffer: None,
+            checkpoint_every: None,
             seed: 0,
         }
     }
+}
+
+/// What [`add_scene`] reports to its callback; returning `Break` stops it.
+#[derive(Clone)]
+pub enum FinetuneEvent<'a> {
+    /// Frozen features of `done` of `views` views are in the buffer.
+    Caching { done: usize, views: usize },
+    /// A training step finished.
+    Step(&'a FinetuneProgress),
+    /// Time for a checkpoint ([`FinetuneConfig::checkpoint_every`]): the scene's current
+    /// tensors, to export, and how far training is.
+    Checkpoint { net: &'a MultiSceneNet, scene: usize, at: ResumePoint },
+}
+
+/// How far an interrupted fine-tune had come: with a checkpoint of the scene's tensors, what
+/// a later run needs to go on with the rest of the budget.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ResumePoint {
+    pub steps: usize,
+    pub elapsed_s: f64,
+    /// Share of the budget used (the larger of steps and time).
+    pub budget_used: f64,
+    /// Whether training was still on the feature buffer (the head alone).
+    pub on_buffer: bool,
 }
 
 #[derive(Debug, Clone)]
@@ -119,7 +170,7 @@ pub fn add_scene(
     source: &mut dyn SampleSource,
     heldout: &[Sample],
     config: &FinetuneConfig,
-    mut on_progress: impl FnMut(&FinetuneProgress) -> ControlFlow<()>,
+    mut on_progress: impl FnMut(FinetuneEvent) -> ControlFlow<()>,
 ) -> Result<FinetuneReport, Error> {
     let units = net.backbone().units();
     if config.frozen_units > units {
@@ -128,29 +179,47 @@ pub fn add_scene(
             config.frozen_units
         )));
     }
+    let start = Instant::now();
     let scene = net.add_scene(name, init)?;
     net.set_centre(scene, centre)?;
     net.prune_unused(scene)?;
-    let frozen: Vec<String> = (0..config.frozen_units).map(|u| unit_prefix(net, u)).collect();
-    let trainable: Vec<Key> = net
-        .store
-        .iter()
-        .filter(|(k, p)| {
-            k.scene == Some(scene)
-                && p.role == Role::Scene
-                && !frozen.iter().any(|f| k.name.starts_with(f))
-        })
-        .map(|(k, _)| k.clone())
-        .collect();
-    let schedule = CosineSchedule {
-        base: config.lr,
-        warmup: config.warmup,
-        total: config.max_steps,
-        final_fraction: config.final_lr_fraction,
-    };
-    let mut opt = AdamW::new(config.adamw);
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
-    let start = Instant::now();
+    let mut buffer = match config.buffer {
+        Some(b) => {
+            let mut stopped = false;
+            let buffer = FeatureBuffer::build(net, scene, source, b.views, 8, &mut rng, |done| {
+                let event = on_progress(FinetuneEvent::Caching { done, views: b.views });
+                stopped = event.is_break();
+                event
+            })?;
+            if stopped {
+                return Ok(FinetuneReport {
+                    scene,
+                    steps: 0,
+                    best_heldout_error: None,
+                    stopped_early: false,
+                    elapsed: start.elapsed(),
+                });
+            }
+            Some((buffer, b))
+        }
+        None => None,
+    };
+    let trainable = |net: &MultiSceneNet, frozen_units: usize| -> Vec<Key> {
+        let frozen: Vec<String> = (0..frozen_units).map(|u| unit_prefix(net, u)).collect();
+        net.store
+            .iter()
+            .filter(|(k, p)| {
+                k.scene == Some(scene)
+                    && p.role == Role::Scene
+                    && !frozen.iter().any(|f| k.name.starts_with(f))
+            })
+            .map(|(k, _)| k.clone())
+            .collect()
+    };
+    let frame_keys = trainable(net, config.frozen_units);
+    let head_keys = trainable(net, units);
+    let mut opt = AdamW::new(config.adamw);
     let snapshot = |net: &MultiSceneNet| -> Result<Vec<(Key, Tensor)>, Error> {
         net.store
             .iter()
@@ -158,18 +227,40 @@ pub fn add_scene(
             .map(|(k, p)| Ok((k.clone(), p.var.as_tensor().copy()?)))
             .collect()
     };
+    let device = net.store.device().clone();
     let (mut best, mut best_state, mut stale, mut stopped_early, mut steps) =
         (None::<f32>, None, 0, false, 0);
+    // The phase (head on the buffer, then frames) and where its own rate schedule starts.
+    let (mut phase_start, mut phase_steps) = (0.0, 0);
+    let mut last_checkpoint = Instant::now();
     while steps < config.max_steps && config.max_time.is_none_or(|t| start.elapsed() < t) {
-        let lr = schedule.lr(steps);
-        let batch = Batch::draw(source, config.batch_size, &mut rng)?;
-        let k = config.frozen_units;
-        let features = net.forward_units(&batch.image, scene, 0..k, false)?.detach();
-        let features = net.forward_units(&features, scene, k..units, true)?;
-        let pred = net.forward_head(&features, scene, true)?;
-        let loss = coord_loss(&pred.coords, &pred.sigma, &batch.coords, &batch.mask)?;
+        let used = budget_used(steps, config, start.elapsed());
+        if buffer.as_ref().is_some_and(|(_, b)| used >= b.share) {
+            buffer = None;
+            (phase_start, phase_steps, stale) = (used, 0, 0);
+        }
+        let phase_end = buffer.as_ref().map_or(1.0, |(_, b)| b.share.min(1.0));
+        let within = (used - phase_start) / (phase_end - phase_start).max(1e-9);
+        let lr = rate(config, phase_steps, within);
+        phase_steps += 1;
+        let (loss, keys) = match &buffer {
+            Some((buffer, b)) => {
+                let (features, coords, mask) = buffer.draw(b.cells_per_step, &mut rng, &device)?;
+                let pred = net.forward_head(&features, scene, true)?;
+                (coord_loss(&pred.coords, &pred.sigma, &coords, &mask)?, &head_keys)
+            }
+            None => {
+                let batch = Batch::draw(source, config.batch_size, &mut rng)?;
+                let k = config.frozen_units;
+                let features = net.forward_units(&batch.image, scene, 0..k, false)?.detach();
+                let features = net.forward_units(&features, scene, k..units, true)?;
+                let pred = net.forward_head(&features, scene, true)?;
+                let loss = coord_loss(&pred.coords, &pred.sigma, &batch.coords, &batch.mask)?;
+                (loss, &frame_keys)
+            }
+        };
         let grads = loss.loss.backward()?;
-        for key in &trainable {
+        for key in keys {
             let p = net.store.get(key).expect("trainable key exists");
             if let Some(g) = grads.get(p.var.as_tensor()) {
                 opt.update(key, p, g, lr)?;
@@ -197,8 +288,20 @@ pub fn add_scene(
             heldout_error: heldout_now,
             elapsed: start.elapsed(),
         };
-        if on_progress(&progress).is_break() {
+        if on_progress(FinetuneEvent::Step(&progress)).is_break() {
             break;
+        }
+        if config.checkpoint_every.is_some_and(|every| last_checkpoint.elapsed() >= every) {
+            last_checkpoint = Instant::now();
+            let at = ResumePoint {
+                steps,
+                elapsed_s: start.elapsed().as_secs_f64(),
+                budget_used: budget_used(steps, config, start.elapsed()),
+                on_buffer: buffer.is_some(),
+            };
+            if on_progress(FinetuneEvent::Checkpoint { net, scene, at }).is_break() {
+                break;
+            }
         }
         if config.patience > 0 && stale >= config.patience {
             stopped_early = true;
@@ -222,4 +325,22 @@ pub fn add_scene(
         stopped_early,
         elapsed: start.elapsed(),
     })
+}
+
+/// Share of the budget used after `steps` steps and `elapsed` time: whichever of the step
+/// and time budgets is further along.
+fn budget_used(steps: usize, config: &FinetuneConfig, elapsed: Duration) -> f64 {
+    let by_steps = steps as f64 / config.max_steps.max(1) as f64;
+    let by_time = config.max_time.map_or(0.0, |t| elapsed.as_secs_f64() / t.as_secs_f64());
+    by_steps.max(by_time)
+}
+
+/// The learning rate `phase_steps` steps into a phase that is `within` (0..1) done: linear
+/// warm-up over `config.warmup` steps, then cosine annealing to `final_lr_fraction`.
+fn rate(config: &FinetuneConfig, phase_steps: usize, within: f64) -> f64 {
+    if phase_steps < config.warmup {
+        return config.lr * (phase_steps + 1) as f64 / config.warmup as f64;
+    }
+    let cosine = 0.5 * (1.0 + (std::f64::consts::PI * within.clamp(0.0, 1.0)).cos());
+    config.lr * (config.final_lr_fraction + (1.0 - config.final_lr_fraction) * cosine)
 }

@@ -16,6 +16,7 @@ pub mod conv;
 pub mod cpu;
 pub mod data;
 pub mod export;
+pub mod feature_buffer;
 pub mod finetune;
 pub mod gradnorm;
 pub mod head;

@@ -52,13 +52,8 @@ impl SynthConfig {
     /// The 7-Scenes camera (f = 525 at 640 pixels wide, principal point at the image centre),
     /// scaled to the configured width.
     pub fn intrinsics(&self) -> Intrinsics {
-        let focal = 525.0 * self.width as f64 / 640.0;
-        Intrinsics {
-            fx: focal,
-            fy: focal,
-            cx: self.width as f64 / 2.0,
-            cy: self.height as f64 / 2.0,
-        }
+        let size = |v: usize| u32::try_from(v).unwrap_or(u32::MAX);
+        Intrinsics::complete(size(self.width), size(self.height), None, None, (None, None))
     }
 
     pub fn validate(&self) -> Result<(), Error> {

@@ -56,7 +56,9 @@ impl Catalogue {
             "SELECT id, bytes FROM blobs b \
              WHERE (state = 'deleting' AND claimed_at <= $2) OR (state = 'live' AND pinned_until <= $1 \
                AND NOT EXISTS (SELECT 1 FROM base_models m WHERE m.blob_id = b.id) \
-               AND NOT EXISTS (SELECT 1 FROM scene_versions v WHERE v.blob_id = b.id)) \
+               AND NOT EXISTS (SELECT 1 FROM scene_versions v WHERE v.blob_id = b.id) \
+               AND NOT EXISTS (SELECT 1 FROM jobs j WHERE j.checkpoint_blob = b.id \
+                               AND j.state IN ('queued', 'running'))) \
              ORDER BY id",
         )
         .bind(now)
@@ -98,7 +100,9 @@ impl Catalogue {
                    ((state = 'deleting' AND claimed_at <= $3) OR (state = 'live' \
                     AND pinned_until <= $2 \
                     AND NOT EXISTS (SELECT 1 FROM base_models m WHERE m.blob_id = $1) \
-                    AND NOT EXISTS (SELECT 1 FROM scene_versions v WHERE v.blob_id = $1)))",
+                    AND NOT EXISTS (SELECT 1 FROM scene_versions v WHERE v.blob_id = $1) \
+                    AND NOT EXISTS (SELECT 1 FROM jobs j WHERE j.checkpoint_blob = $1 \
+                                    AND j.state IN ('queued', 'running'))))",
             )
             .bind(id.as_str())
             .bind(now)

@@ -15,7 +15,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use sqlx::any::AnyRow;
 
+use super::blobs::{BlobPin, lock_live_blob};
 use super::{Backend, Catalogue, col, enum_col, json_col, ms, new_id, now_ms, opt_json_col};
+use crate::blob::BlobId;
 use crate::error::{Error, Result};
 
 /// Where a job is in its life.
@@ -92,6 +94,16 @@ pub struct Job {
     pub started_at: Option<i64>,
     pub finished_at: Option<i64>,
     pub updated_at: i64,
+    /// The latest checkpoint a worker saved; a later attempt resumes from it.
+    pub checkpoint: Option<Checkpoint>,
+}
+
+/// A job's saved state: a blob (kept from garbage collection while the job is queued or
+/// running) and what the worker wants to know about it (opaque JSON).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Checkpoint {
+    pub blob_id: BlobId,
+    pub meta: Value,
 }
 
 /// What [`Catalogue::reap_stale_jobs`] did.
@@ -107,7 +119,8 @@ pub struct StaleJobs {
 macro_rules! job_columns {
     () => {
         "id, kind, payload, state, progress, result, error, attempts, max_attempts, worker_id, \
-         heartbeat_at, created_at, started_at, finished_at, updated_at"
+         heartbeat_at, created_at, started_at, finished_at, updated_at, checkpoint_blob, \
+         checkpoint"
     };
 }
 
@@ -144,6 +157,13 @@ impl Job {
             started_at: col(row, "started_at")?,
             finished_at: col(row, "finished_at")?,
             updated_at: col(row, "updated_at")?,
+            checkpoint: match col::<Option<String>>(row, "checkpoint_blob")? {
+                Some(blob) => Some(Checkpoint {
+                    blob_id: blob.parse()?,
+                    meta: opt_json_col(row, "checkpoint")?.unwrap_or(Value::Null),
+                }),
+                None => None,
+            },
         })
     }
 }
@@ -236,6 +256,37 @@ impl Catalogue {
         .execute(&self.pool)
         .await?;
         self.owned(id, worker, done.rows_affected()).await
+    }
+
+    /// Records the worker's checkpoint of its running job: a blob stored with
+    /// [`crate::Registry::store_blob`] (`pin`) and its description. The job's reference then
+    /// protects the blob until the job is over; the previous checkpoint becomes garbage.
+    pub async fn save_checkpoint(
+        &self,
+        id: &str,
+        worker: &str,
+        pin: &BlobPin,
+        meta: &Value,
+    ) -> Result<()> {
+        let mut tx = self.begin_write().await?;
+        lock_live_blob(&mut tx, pin).await?;
+        let done = sqlx::query(
+            "UPDATE jobs SET checkpoint_blob = $3, checkpoint = $4, heartbeat_at = $5, \
+                 updated_at = $5 \
+             WHERE id = $1 AND worker_id = $2 AND state = 'running'",
+        )
+        .bind(id)
+        .bind(worker)
+        .bind(pin.id.as_str())
+        .bind(meta.to_string())
+        .bind(now_ms())
+        .execute(&mut *tx)
+        .await?;
+        if done.rows_affected() != 1 {
+            return Err(self.not_owned(id, worker).await);
+        }
+        tx.commit().await?;
+        Ok(())
     }
 
     /// Marks the worker's job succeeded with its result.

@@ -29,7 +29,7 @@ use sqlx::migrate::{Migration, MigrationType, Migrator};
 use sqlx::{Any, AnyPool, SqlSafeStr, Transaction};
 
 pub use blobs::BlobPin;
-pub use jobs::{Job, JobState, NewJob, StaleJobs};
+pub use jobs::{Checkpoint, Job, JobState, NewJob, StaleJobs};
 pub use models::{BaseModel, NewBaseModel};
 pub(crate) use scenes::Target;
 pub use scenes::{Evaluation, NewScene, NewSceneVersion, Scene, SceneStatus, SceneVersion};
@@ -57,22 +57,38 @@ impl Backend {
     }
 
     fn migrator(self) -> Migrator {
-        let (description, sql) = match self {
-            Self::Sqlite => {
-                ("catalogue", include_str!("../../../migrations/sqlite/0001_catalogue.sql"))
-            }
-            Self::Postgres => {
-                ("catalogue", include_str!("../../../migrations/postgres/0001_catalogue.sql"))
-            }
+        let migrations: [(&str, &'static str); 2] = match self {
+            Self::Sqlite => [
+                ("catalogue", include_str!("../../../migrations/sqlite/0001_catalogue.sql")),
+                (
+                    "job checkpoints",
+                    include_str!("../../../migrations/sqlite/0002_job_checkpoints.sql"),
+                ),
+            ],
+            Self::Postgres => [
+                ("catalogue", include_str!("../../../migrations/postgres/0001_catalogue.sql")),
+                (
+                    "job checkpoints",
+                    include_str!("../../../migrations/postgres/0002_job_checkpoints.sql"),
+                ),
+            ],
         };
         // Embedded, so a deployed binary carries its schema and needs no migrations folder.
-        Migrator::with_migrations(vec![Migration::new(
-            1,
-            description.into(),
-            MigrationType::Simple,
-            sql.into_sql_str(),
-            false,
-        )])
+        Migrator::with_migrations(
+            migrations
+                .into_iter()
+                .zip(1..)
+                .map(|((description, sql), version)| {
+                    Migration::new(
+                        version,
+                        description.into(),
+                        MigrationType::Simple,
+                        sql.into_sql_str(),
+                        false,
+                    )
+                })
+                .collect(),
+        )
     }
 }
 

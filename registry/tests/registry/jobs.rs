@@ -106,3 +106,38 @@ catalogue_test!(dead_worker_job_is_retried_then_failed, |env: Arc<Env>| async mo
     assert_eq!((failed.state, failed.attempts), (JobState::Failed, 2));
     assert_eq!(queue.job(&live).await.unwrap().state, JobState::Running);
 });
+
+catalogue_test!(checkpoints_live_as_long_as_their_job, |env: Arc<Env>| async move {
+    let registry = &env.registry;
+    let queue = env.catalogue();
+    let tune = queue.enqueue_job(&job("fine_tune", 3)).await.unwrap();
+    queue.claim_job("w1", None).await.unwrap().unwrap();
+    let first = registry.store_blob(bytes::Bytes::from_static(b"checkpoint one")).await.unwrap();
+    queue.save_checkpoint(&tune.id, "w1", &first, &json!({ "steps": 10 })).await.unwrap();
+    let saved = queue.job(&tune.id).await.unwrap().checkpoint.unwrap();
+    assert_eq!((saved.blob_id, saved.meta), (first.id.clone(), json!({ "steps": 10 })));
+    // Only the job's holder may save one.
+    let other = registry.store_blob(bytes::Bytes::from_static(b"not mine")).await.unwrap();
+    let refused = queue.save_checkpoint(&tune.id, "w2", &other, &json!({})).await;
+    assert!(matches!(refused, Err(Error::Conflict(_))), "{refused:?}");
+
+    // The job's reference keeps its checkpoint from the collector, while requeued too.
+    let collected = registry.collect_garbage(Duration::ZERO).await.unwrap();
+    assert!(!collected.deleted.contains(&first.id), "{collected:?}");
+    registry.blobs().get(&first.id).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(5)).await;
+    queue.reap_stale_jobs(Duration::from_millis(1)).await.unwrap();
+    assert_eq!(queue.job(&tune.id).await.unwrap().state, JobState::Queued);
+    assert!(registry.collect_garbage(Duration::ZERO).await.unwrap().deleted.is_empty());
+
+    // A newer checkpoint replaces it; the older one is garbage, and so is the last one
+    // once the job is over.
+    queue.claim_job("w2", None).await.unwrap().unwrap();
+    let second = registry.store_blob(bytes::Bytes::from_static(b"checkpoint two")).await.unwrap();
+    queue.save_checkpoint(&tune.id, "w2", &second, &json!({ "steps": 20 })).await.unwrap();
+    let collected = registry.collect_garbage(Duration::ZERO).await.unwrap();
+    assert_eq!(collected.deleted, [first.id.clone()]);
+    queue.complete_job(&tune.id, "w2", &json!(null)).await.unwrap();
+    let collected = registry.collect_garbage(Duration::ZERO).await.unwrap();
+    assert_eq!(collected.deleted, [second.id.clone()]);
+});

@@ -9,6 +9,7 @@ use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use ofvl_model::model_dir::ModelDir;
 use ofvl_model::net::SceneInit;
+use ofvl_model::net::finetune::{BufferConfig, FinetuneEvent};
 use ofvl_model::new_scene::{NewSceneOptions, learn_scene};
 
 /// Fine-tune a new scene's task-specific parameters (w~ of layers whose score is >= lambda,
@@ -29,15 +30,16 @@ pub struct AddSceneArgs {
     /// BN, SE and head; default: the base's first scene.
     #[arg(long)]
     init: Option<String>,
-    /// Step budget.
-    #[arg(long, default_value_t = 2000)]
+    /// Step budget (optimizer steps: on the feature buffer a step takes about 30 ms on 2
+    /// cores, on frames about 0.2 s).
+    #[arg(long, default_value_t = 20_000)]
     steps: usize,
     /// Wall-time budget in minutes (whichever budget runs out first ends training).
     #[arg(long)]
     minutes: Option<f64>,
     #[arg(long, default_value_t = 4)]
     batch: usize,
-    #[arg(long, default_value_t = 1e-3)]
+    #[arg(long, default_value_t = 3e-3)]
     lr: f64,
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -45,8 +47,20 @@ pub struct AddSceneArgs {
     #[arg(long, default_value_t = 10)]
     holdout_every: usize,
     /// Evaluate the held-out frames every this many steps.
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 500)]
     eval_every: usize,
+    /// Train the head alone on the frozen features of this many augmented views, computed
+    /// once (0: train the scene's backbone tensors and head on frames; at most 8 views per
+    /// training frame are used).
+    #[arg(long, default_value_t = 2048)]
+    buffer_views: usize,
+    /// Cells per step when training on the feature buffer.
+    #[arg(long, default_value_t = 4096)]
+    cells_per_step: usize,
+    /// Share of the budget spent on the feature buffer; the rest trains the scene's
+    /// backbone tensors and head on frames.
+    #[arg(long, default_value_t = 1.0)]
+    buffer_share: f64,
 }
 
 pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
@@ -73,14 +87,36 @@ pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
         seed: args.seed,
         holdout_every: args.holdout_every,
         eval_every: args.eval_every,
+        checkpoint_every: None,
+        buffer: (args.buffer_views > 0).then_some(BufferConfig {
+            views: args.buffer_views,
+            cells_per_step: args.cells_per_step,
+            share: args.buffer_share,
+        }),
     };
     let bar = ProgressBar::new(args.steps as u64);
     bar.set_style(ProgressStyle::with_template(
         "{elapsed_precise} [{bar:30}] {pos}/{len} eta {eta} {msg}",
     )?);
     let mut heldout_error = None;
-    let report = learn_scene(&mut net, &name, init, &args.scene, &options, |progress| {
+    let report = learn_scene(&mut net, &name, init, &args.scene, &options, |event| {
+        let progress = match event {
+            FinetuneEvent::Caching { done, views } => {
+                bar.set_message(format!("computing frozen features: {done}/{views} views"));
+                return ControlFlow::Continue(());
+            }
+            FinetuneEvent::Step(progress) => progress,
+            FinetuneEvent::Checkpoint { .. } => return ControlFlow::Continue(()),
+        };
         bar.set_position(progress.step as u64);
+        if let Some(e) = progress.heldout_error {
+            let line = format!(
+                "step {}, {:.0} s: held-out cell error {e:.3} m",
+                progress.step,
+                progress.elapsed.as_secs_f64()
+            );
+            if bar.is_hidden() { eprintln!("{line}") } else { bar.println(line) }
+        }
         heldout_error = progress.heldout_error.or(heldout_error);
         let held = heldout_error.map_or("-".to_owned(), |e| format!("{e:.3}"));
         bar.set_message(format!("cell error {:.3} m, held-out {held} m", progress.mean_error));

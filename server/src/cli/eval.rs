@@ -31,6 +31,13 @@ pub struct EvalArgs {
     /// Evaluate at most this many frames, evenly spread over the split.
     #[arg(long)]
     max_frames: Option<usize>,
+    /// Largest median predicted uncertainty (metres) of a pose's inliers for it to be
+    /// reported (default: the service's).
+    #[arg(long)]
+    max_inlier_sigma: Option<f64>,
+    /// Smallest share of cells that must be inliers (default: the service's).
+    #[arg(long)]
+    min_inlier_ratio: Option<f64>,
 }
 
 fn parse_threshold(text: &str) -> Result<Threshold, String> {
@@ -52,13 +59,16 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let frames = test_frames(&args.scene, args.max_frames)?;
     let bar = ProgressBar::new(frames.len() as u64);
     bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")?);
+    let mut options = LocalizeOptions::default();
+    options.max_inlier_sigma_m = args.max_inlier_sigma.unwrap_or(options.max_inlier_sigma_m);
+    options.ransac.min_inlier_ratio =
+        args.min_inlier_ratio.unwrap_or(options.ransac.min_inlier_ratio);
     let mut localized = 0;
-    let evaluation =
-        evaluate(&net, &frames, &LocalizeOptions::default(), &args.within, |_, result| {
-            localized += usize::from(result.error.is_some());
-            bar.inc(1);
-            bar.set_message(format!("{localized} localized"));
-        })?;
+    let evaluation = evaluate(&net, &frames, &options, &args.within, |_, result| {
+        localized += usize::from(result.error.is_some());
+        bar.inc(1);
+        bar.set_message(format!("{localized} localized"));
+    })?;
     bar.finish_and_clear();
     dir.write_evaluation(&name, &evaluation)?;
     let summary = &evaluation.summary;

@@ -9,6 +9,8 @@ use ofvl_model::dataset::Dataset;
 mod add_scene;
 mod backends;
 mod eval;
+mod learning_curve;
+mod localize;
 mod serve;
 mod solve_pose;
 mod synth;
@@ -39,6 +41,10 @@ enum Command {
     AddScene(add_scene::AddSceneArgs),
     /// Evaluate a scene's test split: median errors and 5cm/5deg.
     Eval(eval::EvalArgs),
+    /// Localize image files in a scene of a model folder; prints JSON.
+    Localize(localize::LocalizeArgs),
+    /// Render a base model's learning curve (CSV) as a Markdown table and an SVG plot.
+    LearningCurve(learning_curve::LearningCurveArgs),
 }
 
 impl Cli {
@@ -51,6 +57,8 @@ impl Cli {
             Command::TrainBase(args) => train_base::run(&args),
             Command::AddScene(args) => add_scene::run(&args),
             Command::Eval(args) => eval::run(&args),
+            Command::Localize(args) => localize::run(&args),
+            Command::LearningCurve(args) => learning_curve::run(&args),
         }
     }
 }

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use anyhow::Context;
 use ofvl_server::http::{self, AccessPolicy, AppState, Limits, Metrics, SceneIntake};
 use ofvl_server::import::import_model_dir;
-use ofvl_server::jobs::{Worker, WorkerSettings};
+use ofvl_server::jobs::{ComputeBudget, Worker, WorkerSettings};
 use ofvl_server::models::ModelCache;
 
 use super::backends::{BackendArgs, init_logging};
@@ -36,7 +36,7 @@ pub struct ServeArgs {
     #[arg(long = "scene-root", env = "OFVL_SCENE_ROOTS", value_delimiter = ',')]
     scene_roots: Vec<PathBuf>,
     /// Step budget of a fine-tune job, unless the request sets one.
-    #[arg(long, env = "OFVL_JOB_STEPS", default_value_t = 2000)]
+    #[arg(long, env = "OFVL_JOB_STEPS", default_value_t = 20_000)]
     job_steps: usize,
     /// Wall-time budget of a fine-tune job in minutes, unless the request sets one.
     #[arg(long, env = "OFVL_JOB_MINUTES", default_value_t = 10.0)]
@@ -50,6 +50,13 @@ pub struct ServeArgs {
     /// Memory for cached scene networks, in MiB of scene blobs.
     #[arg(long, env = "OFVL_CACHE_MB", default_value_t = 256)]
     cache_mb: usize,
+    /// Threads of an in-process fine-tune job; default: half the cores (at least one), so
+    /// localization keeps the rest.
+    #[arg(long, env = "OFVL_JOB_THREADS")]
+    job_threads: Option<usize>,
+    /// Scheduler niceness of fine-tune threads (0-19): localization comes first.
+    #[arg(long, env = "OFVL_JOB_NICE", default_value_t = 10)]
+    job_nice: i32,
 }
 
 pub fn run(args: &ServeArgs) -> anyhow::Result<()> {
@@ -69,6 +76,7 @@ async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             .with_context(|| format!("importing {}", args.import.display()))?;
         tracing::info!(base = %base.id, from = %args.import.display(), "imported base model");
     }
+    let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     let state = Arc::new(AppState {
         access: AccessPolicy { token: args.token.clone(), guard_reads: args.guard_reads },
         limits: Limits { max_body_bytes: args.max_body_mb << 20, ..Limits::default() },
@@ -81,18 +89,20 @@ async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             max_minutes: Some(args.job_minutes),
             eval_frames: Some(args.eval_frames),
         },
-        localize_permits: tokio::sync::Semaphore::new(
-            std::thread::available_parallelism().map_or(2, |n| n.get()),
-        ),
+        localize_permits: tokio::sync::Semaphore::new(cores),
         registry: registry.clone(),
     });
     let (stop, stopped) = tokio::sync::watch::channel(false);
+    let compute = ComputeBudget {
+        threads: args.job_threads.unwrap_or(cores / 2).max(1),
+        nice: args.job_nice,
+    };
     let mut workers = Vec::new();
     for i in 0..args.workers {
         let worker = Worker::new(
             registry.clone(),
             format!("{}-serve-{i}", hostname()),
-            WorkerSettings::default(),
+            WorkerSettings { compute, ..WorkerSettings::default() },
         );
         let stopped = stopped.clone();
         workers.push(tokio::spawn(async move { worker.run(stopped).await }));

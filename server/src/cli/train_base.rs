@@ -62,6 +62,10 @@ pub struct TrainBaseArgs {
     /// (OUT/learning-curve.csv); 0 turns the evaluation off.
     #[arg(long, default_value_t = 20)]
     curve_frames: usize,
+    /// Also write the learning curve as DIR/learning-curve.md (table) and
+    /// DIR/learning-curve.svg (plot) at every checkpoint, e.g. `docs/base-model`.
+    #[arg(long)]
+    docs: Option<PathBuf>,
     /// Start afresh even if OUT holds a checkpoint.
     #[arg(long)]
     restart: bool,
@@ -147,6 +151,10 @@ pub fn run(args: &TrainBaseArgs) -> anyhow::Result<()> {
             window.clear();
             let row = curve.record(&trainer.net, step, stats.lr, train_error)?;
             bar.suspend(|| eprintln!("{row}"));
+            if let Some(docs) = &args.docs {
+                let csv = std::fs::read_to_string(&curve.path)?;
+                super::learning_curve::write(&csv, docs)?;
+            }
         }
     }
     bar.finish_and_clear();

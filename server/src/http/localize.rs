@@ -12,16 +12,15 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use axum::Json;
-use axum::extract::{FromRequest, Multipart, Path, Query, Request, State};
+use axum::extract::{Path, Query, Request, State};
 use bytes::Bytes;
 use image::{ImageFormat, ImageReader, RgbImage};
 use ofvl_model::camera::Intrinsics;
-use ofvl_model::localize::{LocalizeOptions, Timings, localize};
-use ofvl_model::pose::{ErrorStats, NotLocalizedReason, Verdict};
+use ofvl_model::localize::{LocalizeOptions, PoseReport, Timings, localize};
 use serde::{Deserialize, Serialize};
 
 use super::catalogue::resolve_scene;
-use super::{ApiError, AppState, content_type};
+use super::{ApiError, AppState, body, content_type};
 use crate::models::LoadedScene;
 
 /// Largest image side accepted; larger images are refused before decoding.
@@ -46,23 +45,11 @@ pub struct TimingsMs {
 
 #[derive(Serialize)]
 pub struct LocalizeResponse {
-    /// `localized` or `not_localized`; only a localized frame carries a pose.
-    status: &'static str,
     scene_id: String,
     scene: String,
     version: i64,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    camera_to_world: Option<[[f64; 4]; 4]>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    quaternion_wxyz: Option<[f64; 4]>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    translation: Option<[f64; 3]>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    reason: Option<NotLocalizedReason>,
-    inliers: usize,
-    inlier_ratio: f64,
-    correspondences: usize,
-    reprojection_error_px: Option<ErrorStats>,
+    #[serde(flatten)]
+    pose: PoseReport,
     intrinsics: Intrinsics,
     timings_ms: TimingsMs,
 }
@@ -99,11 +86,7 @@ pub async fn localize_one(
         decode(parts.images.remove(0), None, intrinsics)?
     } else {
         let format = image_format(&content_type)?;
-        let limit = state.limits.max_body_bytes;
-        let body = Bytes::from_request(request, &state)
-            .await
-            .map_err(|e| ApiError::from_body_rejection(e.status(), e.body_text(), limit))?;
-        decode(body, Some(format), query.intrinsics()?)?
+        decode(body::raw(request, &state).await?, Some(format), query.intrinsics()?)?
     };
     let loaded = state.models.scene(&scene).await?;
     Ok(Json(run(&state, loaded, query1).await?))
@@ -157,35 +140,12 @@ async fn run(
                 ofvl_model::Error::InvalidInput(message) => ApiError::Unprocessable(message),
                 other => ApiError::Internal(other.to_string()),
             })?;
-    let estimate = localization.estimate;
-    let pose = estimate.pose;
-    let reason = match estimate.verdict {
-        Verdict::Localized => None,
-        Verdict::NotLocalized { reason } => Some(reason),
-    };
     let Timings { network, solver, total } = localization.timings_ms;
     Ok(LocalizeResponse {
-        status: if pose.is_some() { "localized" } else { "not_localized" },
         scene_id: loaded.scene_id.clone(),
         scene: loaded.name.clone(),
         version: loaded.version,
-        camera_to_world: pose.map(|p| {
-            let r = p.rotation;
-            let t = p.translation;
-            [
-                [r[0][0], r[0][1], r[0][2], t[0]],
-                [r[1][0], r[1][1], r[1][2], t[1]],
-                [r[2][0], r[2][1], r[2][2], t[2]],
-                [0.0, 0.0, 0.0, 1.0],
-            ]
-        }),
-        quaternion_wxyz: pose.map(|p| p.quaternion_wxyz),
-        translation: pose.map(|p| p.translation),
-        reason,
-        inliers: estimate.inliers,
-        inlier_ratio: estimate.inlier_ratio,
-        correspondences: estimate.correspondences,
-        reprojection_error_px: estimate.reprojection_error_px,
+        pose: PoseReport::from(&localization.estimate),
         intrinsics,
         timings_ms: TimingsMs {
             decode: query.decode_ms,
@@ -217,17 +177,6 @@ struct PartialIntrinsics {
     fy: Option<f64>,
     cx: Option<f64>,
     cy: Option<f64>,
-}
-
-impl PartialIntrinsics {
-    fn complete(self, width: u32, height: u32) -> Intrinsics {
-        Intrinsics {
-            fx: self.fx,
-            fy: self.fy.unwrap_or(self.fx),
-            cx: self.cx.unwrap_or(f64::from(width) / 2.0),
-            cy: self.cy.unwrap_or(f64::from(height) / 2.0),
-        }
-    }
 }
 
 fn image_format(content_type: &str) -> Result<ImageFormat, ApiError> {
@@ -276,10 +225,10 @@ fn decode(
     if width < 16 || height < 16 {
         return Err(ApiError::InvalidImage(format!("image of {width}x{height} is too small")));
     }
-    let default_focal = 525.0 * f64::from(width) / 640.0;
-    let intrinsics = intrinsics
-        .unwrap_or(PartialIntrinsics { fx: default_focal, fy: None, cx: None, cy: None })
-        .complete(width, height);
+    let intrinsics = match intrinsics {
+        Some(p) => Intrinsics::complete(width, height, Some(p.fx), p.fy, (p.cx, p.cy)),
+        None => Intrinsics::complete(width, height, None, None, (None, None)),
+    };
     intrinsics.validate().map_err(|e| ApiError::InvalidIntrinsics(e.to_string()))?;
     Ok(Query1 { image, intrinsics, decode_ms: start.elapsed().as_secs_f64() * 1e3 })
 }
@@ -313,17 +262,8 @@ impl FormParts {
 }
 
 async fn read_multipart(request: Request, state: &Arc<AppState>) -> Result<FormParts, ApiError> {
-    let limit = state.limits.max_body_bytes;
-    let mut form = Multipart::from_request(request, state)
-        .await
-        .map_err(|e| ApiError::from_body_rejection(e.status(), e.body_text(), limit))?;
     let mut parts = FormParts { images: Vec::new(), intrinsics: None };
-    let form_error = |e: axum::extract::multipart::MultipartError| {
-        ApiError::from_body_rejection(e.status(), e.body_text(), limit)
-    };
-    while let Some(field) = form.next_field().await.map_err(form_error)? {
-        let name = field.name().unwrap_or("").to_owned();
-        let bytes = field.bytes().await.map_err(form_error)?;
+    for (name, bytes) in body::form_parts(request, state).await? {
         match name.as_str() {
             "image" => parts.images.push(bytes),
             "intrinsics" => {

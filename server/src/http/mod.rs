@@ -4,6 +4,7 @@
 //! Handlers are thin: they parse the request, call into the registry or the model cache,
 //! and shape the JSON. Errors are `ApiError`, which renders one JSON shape.
 
+mod body;
 mod catalogue;
 mod dashboard;
 mod error;

@@ -6,12 +6,11 @@ use std::io::Cursor;
 use std::sync::Arc;
 
 use axum::Json;
-use axum::extract::{FromRequest, Multipart, Request};
+use axum::extract::Request;
 use axum::http::StatusCode;
-use bytes::Bytes;
 
 use super::scenes::{Accepted, CreateOptions, enqueue};
-use super::{ApiError, AppState};
+use super::{ApiError, AppState, body};
 use crate::archive::{self, ArchiveError, ArchiveKind};
 
 pub async fn create_from_upload(
@@ -20,19 +19,17 @@ pub async fn create_from_upload(
     content_type: String,
     request: Request,
 ) -> Result<(StatusCode, Json<Accepted>), ApiError> {
-    let limit = state.limits.max_body_bytes;
     let body = if content_type.starts_with("multipart/form-data") {
-        let mut form = Multipart::from_request(request, &state)
-            .await
-            .map_err(|e| ApiError::from_body_rejection(e.status(), e.body_text(), limit))?;
-        let form_error = |e: axum::extract::multipart::MultipartError| {
-            ApiError::from_body_rejection(e.status(), e.body_text(), limit)
-        };
         let mut archive = None;
-        while let Some(field) = form.next_field().await.map_err(form_error)? {
-            match field.name().unwrap_or("") {
-                "name" => options.name = Some(field.text().await.map_err(form_error)?),
-                "archive" => archive = Some(field.bytes().await.map_err(form_error)?),
+        for (field, bytes) in body::form_parts(request, &state).await? {
+            match field.as_str() {
+                "name" => {
+                    let name = String::from_utf8(bytes.to_vec()).map_err(|_| {
+                        ApiError::BadRequest("the `name` field is not UTF-8".into())
+                    })?;
+                    options.name = Some(name);
+                }
+                "archive" => archive = Some(bytes),
                 other => {
                     return Err(ApiError::BadRequest(format!("unexpected form field {other:?}")));
                 }
@@ -40,9 +37,7 @@ pub async fn create_from_upload(
         }
         archive.ok_or_else(|| ApiError::BadRequest("the form has no `archive` part".into()))?
     } else if ArchiveKind::from_content_type(&content_type).is_some() {
-        Bytes::from_request(request, &state)
-            .await
-            .map_err(|e| ApiError::from_body_rejection(e.status(), e.body_text(), limit))?
+        body::raw(request, &state).await?
     } else {
         return Err(ApiError::UnsupportedMediaType(format!(
             "{content_type} (send application/json, application/x-tar, application/zip or \
