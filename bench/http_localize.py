@@ -78,10 +78,13 @@ def during_job(args, url, frames, idle_p50):
     accepted = call("POST", f"{args.url}/v1/scenes", args.token,
                     {"name": name, "path": args.during_job})
     job = f"{args.url}/v1/jobs/{accepted['job_id']}"
-    deadline = time.time() + 120
-    while call("GET", job, args.token)["state"] == "queued":
-        if time.time() > deadline:
-            raise SystemExit("the fine-tune job did not start within 120 s")
+    deadline = time.time() + 300
+    while True:
+        state = call("GET", job, args.token)
+        if state["state"] == "running" and (state["progress"] or {}).get("phase") == args.job_phase:
+            break
+        if state["state"] not in ("queued", "running") or time.time() > deadline:
+            raise SystemExit(f"the job is not {args.job_phase} within 300 s: {state}")
         time.sleep(0.5)
     started = time.perf_counter()
     latencies, errors = sequential(url, frames, args.requests)
@@ -120,6 +123,8 @@ def main():
     parser.add_argument("--seconds", type=float, default=60.0, help="concurrent phase length")
     parser.add_argument("--during-job", metavar="PATH",
                         help="server folder of a scene to fine-tune during a third phase")
+    parser.add_argument("--job-phase", default="training", choices=["caching", "training"],
+                        help="the job phase to measure in")
     parser.add_argument("--token", help="bearer token for adding and cancelling the job")
     args = parser.parse_args()
 

@@ -52,7 +52,11 @@ impl Default for NewSceneOptions {
             seed: 0,
             holdout_every: 10,
             eval_every: 500,
-            buffer: Some(BufferConfig { views: 2048, ..BufferConfig::default() }),
+            buffer: Some(BufferConfig {
+                views: 2048,
+                adapt_bn_batches: 30,
+                ..BufferConfig::default()
+            }),
             checkpoint_every: None,
         }
     }

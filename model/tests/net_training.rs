@@ -7,7 +7,7 @@ use std::ops::ControlFlow;
 use candle_core::{DType, Device, Tensor};
 use net_common::Views;
 use ofvl_model::Error;
-use ofvl_model::net::data::{Batch, mean_coordinate};
+use ofvl_model::net::data::{Batch, Sample, mean_coordinate};
 use ofvl_model::net::export::{load, scene_blob, shared_blob};
 use ofvl_model::net::finetune::{
     BufferConfig, FinetuneConfig, FinetuneEvent, add_scene, heldout_error,
@@ -241,19 +241,31 @@ fn broken_blobs_are_refused() {
     expect_bad_file(load((&no_score, Path::new("s")), &[], &d), &format!("missing tensor {score}"));
 }
 
+/// A trained two-scene base (loaded back from its blobs) and a third scene to add: its
+/// training views, held-out samples and centre.
+struct NewScene {
+    base: MultiSceneNet,
+    new: Views,
+    heldout: Vec<Sample>,
+    centre: [f32; 3],
+}
+
+fn new_scene() -> NewScene {
+    let (net, _) = trained(Sharing::ScoredConvSceneBn, 40);
+    let mut new = Views::wall(H, W, 4, 3.0);
+    let heldout = Views::wall(H, W, 3, 3.0).0;
+    let centre = mean_coordinate(&mut new, 8, &mut ChaCha8Rng::seed_from_u64(9)).unwrap();
+    NewScene { base: roundtrip(&net), new, heldout, centre }
+}
+
 /// Adding a scene trains it against the frozen base and leaves the shared blob and every
 /// other scene's blob byte-identical.
 #[test]
 fn adding_a_scene_changes_no_other_blob() {
-    let (net, _) = trained(Sharing::ScoredConvSceneBn, 40);
-    let mut base = roundtrip(&net);
+    let NewScene { mut base, mut new, heldout, centre } = new_scene();
     let shared_before = shared_blob(&base).unwrap();
     let scenes_before: Vec<Vec<u8>> =
         (0..2).map(|s| scene_blob(&base, s, DType::F32).unwrap()).collect();
-    let mut new = Views::wall(H, W, 4, 3.0);
-    let heldout = Views::wall(H, W, 3, 3.0).0;
-    let mut rng = ChaCha8Rng::seed_from_u64(9);
-    let centre = mean_coordinate(&mut new, 8, &mut rng).unwrap();
     let config = FinetuneConfig {
         max_steps: 120,
         batch_size: 4,
@@ -316,19 +328,15 @@ fn adding_a_scene_changes_no_other_blob() {
 /// exactly the init scene's, its held-out error falls, no other blob changes.
 #[test]
 fn buffered_features_train_the_head_alone() {
-    let (net, _) = trained(Sharing::ScoredConvSceneBn, 40);
-    let mut base = roundtrip(&net);
+    let NewScene { mut base, mut new, heldout, centre } = new_scene();
     let shared_before = shared_blob(&base).unwrap();
     let scene_before = scene_blob(&base, 1, DType::F32).unwrap();
-    let mut new = Views::wall(H, W, 4, 3.0);
-    let heldout = Views::wall(H, W, 3, 3.0).0;
-    let centre = mean_coordinate(&mut new, 8, &mut ChaCha8Rng::seed_from_u64(9)).unwrap();
     let config = FinetuneConfig {
         max_steps: 400,
         eval_every: 50,
         patience: 0,
         lr: 3e-3,
-        buffer: Some(BufferConfig { views: 24, cells_per_step: 256, share: 1.0 }),
+        buffer: Some(BufferConfig { views: 24, cells_per_step: 256, ..BufferConfig::default() }),
         checkpoint_every: Some(std::time::Duration::ZERO),
         ..FinetuneConfig::default()
     };

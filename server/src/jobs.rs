@@ -201,11 +201,20 @@ impl Worker {
                 return;
             }
         };
-        let result = self.fine_tune(&job, &request).await;
-        if let Some(folder) = &request.cleanup {
+        self.attempt(&job, &request).await;
+        // The job's own data goes once the job is over; a job that is merely no longer ours
+        // (requeued after a missed heartbeat) keeps it for the worker that retries it.
+        if let Some(folder) = &request.cleanup
+            && catalogue.job(&job.id).await.is_ok_and(|j| j.state.is_terminal())
+        {
             let _ = tokio::fs::remove_dir_all(folder).await;
         }
-        let outcome = match result {
+    }
+
+    /// One attempt: train, then register the scene and complete the job, or fail it.
+    async fn attempt(&self, job: &Job, request: &FineTuneRequest) {
+        let catalogue = self.registry.catalogue();
+        let outcome = match self.fine_tune(job, request).await {
             Ok(outcome) => outcome,
             Err(message) => {
                 tracing::warn!(job = %job.id, error = %message, "fine-tune job failed");
@@ -214,7 +223,7 @@ impl Worker {
             }
         };
         let Outcome::Done { blob, params, evaluation, summary, resumed_from_step } = outcome else {
-            tracing::info!(job = %job.id, "fine-tune job cancelled");
+            tracing::info!(job = %job.id, "fine-tune job stopped: cancelled, or no longer ours");
             return;
         };
         let new = NewScene {

@@ -43,17 +43,8 @@ async fn error_code(response: reqwest::Response) -> (StatusCode, String) {
 async fn add_scene_and_localize(catalogue: Catalogue) {
     let service = start(catalogue).await;
     let scene = &fixture().scenes[1];
-    let accepted: Value = service
-        .client
-        .post(service.at("/v1/scenes"))
-        .bearer_auth(TOKEN)
-        .json(&json!({ "name": "new-room", "path": scene }))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let accepted =
+        service.post_json("/v1/scenes", &json!({ "name": "new-room", "path": scene })).await;
     let job_id = accepted["job_id"].as_str().expect("job_id");
     let scene_id = accepted["scene_id"].as_str().expect("scene_id");
     let job = service.wait_for_job(job_id).await;
@@ -353,17 +344,8 @@ async fn interrupted_job_resumes_from_its_checkpoint() {
     let root = fixture.scenes[0].parent().unwrap();
     let service = Service::start_with(Catalogue::Sqlite, &fixture.model, root, None).await;
     let path = fixture.scenes[1].display().to_string();
-    let accepted: Value = service
-        .client
-        .post(service.at("/v1/scenes"))
-        .bearer_auth(TOKEN)
-        .json(&json!({ "name": "resumed", "path": path, "max_steps": 400 }))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let body = json!({ "name": "resumed", "path": path, "max_steps": 400 });
+    let accepted = service.post_json("/v1/scenes", &body).await;
     let job_id = accepted["job_id"].as_str().expect("job_id").to_owned();
     let catalogue = service.registry.catalogue().clone();
 
@@ -384,7 +366,7 @@ async fn interrupted_job_resumes_from_its_checkpoint() {
     let saved_steps = checkpoint.meta["steps"].as_u64().expect("checkpoint steps");
     tokio::time::sleep(Duration::from_millis(300)).await;
     let reaped = catalogue.reap_stale_jobs(Duration::from_millis(250)).await.unwrap();
-    assert_eq!(reaped.requeued, [job_id.clone()]);
+    assert_eq!(reaped.requeued, std::slice::from_ref(&job_id));
 
     let (_stop, stopped) = tokio::sync::watch::channel(false);
     let second = Worker::new(service.registry.clone(), "resumes", Service::worker_settings());

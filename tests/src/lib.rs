@@ -172,6 +172,13 @@ impl Service {
         response.json().await.unwrap_or_else(|e| panic!("GET {path}: not JSON ({e})"))
     }
 
+    /// `POST path` with a JSON body and the bearer token, answered with JSON.
+    pub async fn post_json(&self, path: &str, body: &serde_json::Value) -> serde_json::Value {
+        let response =
+            self.client.post(self.at(path)).bearer_auth(TOKEN).json(body).send().await.unwrap();
+        response.json().await.unwrap_or_else(|e| panic!("POST {path}: not JSON ({e})"))
+    }
+
     /// Polls a job until it ends (or 5 minutes pass) and returns its final JSON.
     pub async fn wait_for_job(&self, job_id: &str) -> serde_json::Value {
         for _ in 0..3000 {

@@ -9,6 +9,7 @@
 //! exactly the per-cell statistics it sees in a whole frame.
 
 use std::ops::ControlFlow;
+use std::time::Instant;
 
 use candle_core::Tensor;
 use rand::Rng;
@@ -29,15 +30,17 @@ pub struct FeatureBuffer {
 
 impl FeatureBuffer {
     /// Runs the whole backbone of `scene` (eval mode) on `views` samples drawn from
-    /// `source`, `batch` at a time, and keeps the valid cells. `on_view(done)` is called
-    /// after each batch and may stop the build (cancellation): the buffer then holds the
-    /// views done so far.
+    /// `source`, `batch` at a time, and keeps the valid cells; fewer views if `deadline`
+    /// passes first (the views done by then, at least one batch). `on_view(done)` is called
+    /// after each batch and may stop the build (cancellation) the same way.
+    #[allow(clippy::too_many_arguments)]
     pub fn build(
         net: &MultiSceneNet,
         scene: usize,
         source: &mut dyn SampleSource,
         views: usize,
         batch: usize,
+        deadline: Option<Instant>,
         rng: &mut ChaCha8Rng,
         mut on_view: impl FnMut(usize) -> ControlFlow<()>,
     ) -> Result<Self, Error> {
@@ -45,7 +48,7 @@ impl FeatureBuffer {
         let mut buffer = FeatureBuffer { channels, features: Vec::new(), coords: Vec::new() };
         let units = net.backbone().units();
         let mut done = 0;
-        while done < views {
+        while done < views && (done == 0 || deadline.is_none_or(|d| Instant::now() < d)) {
             let n = batch.max(1).min(views - done);
             let b = Batch::draw(source, n, rng)?;
             let features = net.forward_units(&b.image, scene, 0..units, false)?;

@@ -50,6 +50,10 @@ pub struct FinetuneConfig {
     pub seed: u64,
 }
 
+/// The largest share of a wall-time budget spent computing the feature buffer; a short
+/// budget gets fewer views rather than no time to train on them.
+const MAX_CACHING_SHARE: f64 = 0.25;
+
 /// The feature buffer of [`FinetuneConfig::buffer`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct BufferConfig {
@@ -60,11 +64,15 @@ pub struct BufferConfig {
     /// Share of the budget (steps or time) spent training the head on the buffer; the rest
     /// trains every scene tensor on frames, starting from that head (1: the buffer only).
     pub share: f64,
+    /// Batches of 8 of the scene's own views whose statistics replace the frozen backbone's
+    /// BatchNorm running statistics (copied from the initial scene) before the features
+    /// are computed (AdaBN); 0 keeps them.
+    pub adapt_bn_batches: usize,
 }
 
 impl Default for BufferConfig {
     fn default() -> Self {
-        BufferConfig { views: 1024, cells_per_step: 4096, share: 1.0 }
+        BufferConfig { views: 1024, cells_per_step: 4096, share: 1.0, adapt_bn_batches: 0 }
     }
 }
 
@@ -186,22 +194,19 @@ pub fn add_scene(
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let mut buffer = match config.buffer {
         Some(b) => {
-            let mut stopped = false;
-            let buffer = FeatureBuffer::build(net, scene, source, b.views, 8, &mut rng, |done| {
-                let event = on_progress(FinetuneEvent::Caching { done, views: b.views });
-                stopped = event.is_break();
-                event
-            })?;
-            if stopped {
-                return Ok(FinetuneReport {
-                    scene,
-                    steps: 0,
-                    best_heldout_error: None,
-                    stopped_early: false,
-                    elapsed: start.elapsed(),
-                });
+            let deadline = config.max_time.map(|t| start + t.mul_f64(MAX_CACHING_SHARE));
+            match fill_buffer(net, scene, source, &b, deadline, &mut rng, &mut on_progress)? {
+                Some(buffer) => Some((buffer, b)),
+                None => {
+                    return Ok(FinetuneReport {
+                        scene,
+                        steps: 0,
+                        best_heldout_error: None,
+                        stopped_early: false,
+                        elapsed: start.elapsed(),
+                    });
+                }
             }
-            Some((buffer, b))
         }
         None => None,
     };
@@ -325,6 +330,33 @@ pub fn add_scene(
         stopped_early,
         elapsed: start.elapsed(),
     })
+}
+
+/// Adapts the scene's BatchNorm statistics if asked, then computes the feature buffer;
+/// `None` if the callback stopped it (cancellation).
+fn fill_buffer(
+    net: &MultiSceneNet,
+    scene: usize,
+    source: &mut dyn SampleSource,
+    config: &BufferConfig,
+    deadline: Option<Instant>,
+    rng: &mut ChaCha8Rng,
+    on_progress: &mut impl FnMut(FinetuneEvent) -> ControlFlow<()>,
+) -> Result<Option<FeatureBuffer>, Error> {
+    let units = net.backbone().units();
+    for _ in 0..config.adapt_bn_batches {
+        // Train-mode forward passes update the running statistics; no step is taken.
+        let batch = Batch::draw(source, 8, rng)?;
+        net.forward_units(&batch.image, scene, 0..units, true)?;
+    }
+    let mut stopped = false;
+    let views = config.views;
+    let buffer = FeatureBuffer::build(net, scene, source, views, 8, deadline, rng, |done| {
+        let event = on_progress(FinetuneEvent::Caching { done, views });
+        stopped = event.is_break();
+        event
+    })?;
+    Ok((!stopped).then_some(buffer))
 }
 
 /// Share of the budget used after `steps` steps and `elapsed` time: whichever of the step

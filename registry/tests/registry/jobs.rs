@@ -136,8 +136,8 @@ catalogue_test!(checkpoints_live_as_long_as_their_job, |env: Arc<Env>| async mov
     let second = registry.store_blob(bytes::Bytes::from_static(b"checkpoint two")).await.unwrap();
     queue.save_checkpoint(&tune.id, "w2", &second, &json!({ "steps": 20 })).await.unwrap();
     let collected = registry.collect_garbage(Duration::ZERO).await.unwrap();
-    assert_eq!(collected.deleted, [first.id.clone()]);
+    assert_eq!(collected.deleted, std::slice::from_ref(&first.id));
     queue.complete_job(&tune.id, "w2", &json!(null)).await.unwrap();
     let collected = registry.collect_garbage(Duration::ZERO).await.unwrap();
-    assert_eq!(collected.deleted, [second.id.clone()]);
+    assert_eq!(collected.deleted, std::slice::from_ref(&second.id));
 });

@@ -61,6 +61,10 @@ pub struct AddSceneArgs {
     /// backbone tensors and head on frames.
     #[arg(long, default_value_t = 1.0)]
     buffer_share: f64,
+    /// Batches of 8 views whose statistics replace the frozen backbone's BatchNorm
+    /// statistics before the feature buffer is computed (0: keep the initial scene's).
+    #[arg(long, default_value_t = 30)]
+    adapt_bn_batches: usize,
 }
 
 pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
@@ -92,6 +96,7 @@ pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
             views: args.buffer_views,
             cells_per_step: args.cells_per_step,
             share: args.buffer_share,
+            adapt_bn_batches: args.adapt_bn_batches,
         }),
     };
     let bar = ProgressBar::new(args.steps as u64);

@@ -149,14 +149,18 @@ fn plot(rows: &[Row]) -> String {
         (left + width - right) / 2.0,
         height - 6.0
     );
-    let series: [(&str, &str, Box<dyn Fn(&Row) -> f64>); 3] = [
-        ("train cell error", "#1f77b4", Box::new(|r| r.train_error / e_max)),
-        ("test cell error", "#ff7f0e", Box::new(|r| r.test_error / e_max)),
-        ("test 5cm/5deg (right axis)", "#2ca02c", Box::new(|r| r.test_share)),
+    // Each series as fractions of its axis.
+    let series: [(&str, &str, Vec<f64>); 3] = [
+        ("train cell error", "#1f77b4", rows.iter().map(|r| r.train_error / e_max).collect()),
+        ("test cell error", "#ff7f0e", rows.iter().map(|r| r.test_error / e_max).collect()),
+        ("test 5cm/5deg (right axis)", "#2ca02c", rows.iter().map(|r| r.test_share).collect()),
     ];
-    for (i, (name, colour, value)) in series.iter().enumerate() {
-        let points: Vec<String> =
-            rows.iter().map(|r| format!("{:.1},{:.1}", x(r.seconds / 60.0), y(value(r)))).collect();
+    for (i, (name, colour, values)) in series.iter().enumerate() {
+        let points: Vec<String> = rows
+            .iter()
+            .zip(values)
+            .map(|(r, &v)| format!("{:.1},{:.1}", x(r.seconds / 60.0), y(v)))
+            .collect();
         let _ = writeln!(
             svg,
             "<polyline points=\"{}\" fill=\"none\" stroke=\"{colour}\" stroke-width=\"2\"/>\

@@ -116,14 +116,16 @@ pub async fn get_job(
     Ok(Json(state.registry.catalogue().job(&id).await?))
 }
 
-/// Cancels a job. A running job stops at its next training step and registers nothing; a job
-/// that never ran has its uploaded dataset removed here, since no worker will.
+/// Cancels a job. A running job stops at its next training step, registers nothing and
+/// removes its uploaded dataset; a queued one (never run, or requeued after a dead worker)
+/// has it removed here, since no worker will.
 pub async fn cancel_job(
     State(state): State<Arc<AppState>>,
     Path(id): Path<String>,
 ) -> Result<Json<Job>, ApiError> {
     let job = state.registry.catalogue().cancel_job(&id).await?;
-    if job.started_at.is_none() {
+    // Claiming sets the heartbeat and requeuing clears it: none means it was queued.
+    if job.heartbeat_at.is_none() {
         let cleanup = serde_json::from_value::<FineTuneRequest>(job.payload.clone())
             .ok()
             .and_then(|request| request.cleanup);
