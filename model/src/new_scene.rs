@@ -33,6 +33,10 @@ pub struct NewSceneOptions {
     pub seed: u64,
     pub holdout_every: usize,
     pub eval_every: usize,
+    /// Stop after this many held-out evaluations without improvement (0: never). The
+    /// held-out error is a mean over cells; it flattens while the pose accuracy still gains,
+    /// so the default waits long.
+    pub patience: usize,
     /// Train the head on a buffer of frozen features (see [`BufferConfig`]); `None`: train
     /// the scene's backbone tensors and head on frames.
     pub buffer: Option<BufferConfig>,
@@ -52,6 +56,7 @@ impl Default for NewSceneOptions {
             seed: 0,
             holdout_every: 10,
             eval_every: 500,
+            patience: 10,
             buffer: Some(BufferConfig {
                 views: 2048,
                 adapt_bn_batches: 30,
@@ -105,6 +110,7 @@ pub fn learn_scene(
         batch_size: options.batch_size,
         lr: options.lr,
         eval_every: options.eval_every,
+        patience: options.patience,
         seed: options.seed,
         buffer,
         checkpoint_every: options.checkpoint_every,

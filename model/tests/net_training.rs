@@ -10,7 +10,7 @@ use ofvl_model::Error;
 use ofvl_model::net::data::{Batch, Sample, mean_coordinate};
 use ofvl_model::net::export::{load, scene_blob, shared_blob};
 use ofvl_model::net::finetune::{
-    BufferConfig, FinetuneConfig, FinetuneEvent, add_scene, heldout_error,
+    BufferConfig, FinetuneConfig, FinetuneEvent, FinetuneReport, add_scene, heldout_error,
 };
 use ofvl_model::net::params::Key;
 use ofvl_model::net::{
@@ -258,14 +258,27 @@ fn new_scene() -> NewScene {
     NewScene { base: roundtrip(&net), new, heldout, centre }
 }
 
+impl NewScene {
+    /// Adds the scene as "c", starting from scene 1's tensors.
+    fn add(
+        &mut self,
+        config: &FinetuneConfig,
+        on_progress: impl FnMut(FinetuneEvent) -> ControlFlow<()>,
+    ) -> FinetuneReport {
+        let NewScene { base, new, heldout, centre } = self;
+        add_scene(base, "c", SceneInit::FromScene(1), *centre, new, heldout, config, on_progress)
+            .unwrap()
+    }
+}
+
 /// Adding a scene trains it against the frozen base and leaves the shared blob and every
 /// other scene's blob byte-identical.
 #[test]
 fn adding_a_scene_changes_no_other_blob() {
-    let NewScene { mut base, mut new, heldout, centre } = new_scene();
-    let shared_before = shared_blob(&base).unwrap();
+    let mut scene = new_scene();
+    let shared_before = shared_blob(&scene.base).unwrap();
     let scenes_before: Vec<Vec<u8>> =
-        (0..2).map(|s| scene_blob(&base, s, DType::F32).unwrap()).collect();
+        (0..2).map(|s| scene_blob(&scene.base, s, DType::F32).unwrap()).collect();
     let config = FinetuneConfig {
         max_steps: 120,
         batch_size: 4,
@@ -275,62 +288,56 @@ fn adding_a_scene_changes_no_other_blob() {
         ..FinetuneConfig::default()
     };
     let mut first_loss = None;
-    let report = add_scene(
-        &mut base,
-        "c",
-        SceneInit::FromScene(1),
-        centre,
-        &mut new,
-        &heldout,
-        &config,
-        |event| {
-            if let FinetuneEvent::Step(p) = event {
-                first_loss.get_or_insert(p.mean_error);
-            }
-            ControlFlow::Continue(())
-        },
-    )
-    .unwrap();
+    let report = scene.add(&config, |event| {
+        if let FinetuneEvent::Step(p) = event {
+            first_loss.get_or_insert(p.mean_error);
+        }
+        ControlFlow::Continue(())
+    });
     assert_eq!(report.scene, 2);
     let best = report.best_heldout_error.unwrap();
     assert!(
         best < first_loss.unwrap(),
         "held-out error {best} not below the first batch's {first_loss:?}"
     );
-    assert_eq!(shared_blob(&base).unwrap(), shared_before);
+    assert_eq!(shared_blob(&scene.base).unwrap(), shared_before);
     for (s, before) in scenes_before.iter().enumerate() {
-        assert_eq!(&scene_blob(&base, s, DType::F32).unwrap(), before, "scene {s} blob changed");
+        assert_eq!(
+            &scene_blob(&scene.base, s, DType::F32).unwrap(),
+            before,
+            "scene {s} blob changed"
+        );
     }
     // The new scene round-trips through its blob, and a fresh init works as well.
-    let reloaded = roundtrip(&base);
-    let x = Batch::stack(&heldout).unwrap().image;
+    let reloaded = roundtrip(&scene.base);
+    let x = Batch::stack(&scene.heldout).unwrap().image;
     assert_eq!(
-        to_vec(&base.forward(&x, 2, false).unwrap().coords),
+        to_vec(&scene.base.forward(&x, 2, false).unwrap().coords),
         to_vec(&reloaded.forward(&x, 2, false).unwrap().coords)
     );
     let frozen = FinetuneConfig { max_steps: 10, frozen_units: 2, eval_every: 0, ..config };
     let r = add_scene(
-        &mut base,
+        &mut scene.base,
         "d",
         SceneInit::Fresh { seed: 3 },
-        centre,
-        &mut new,
+        scene.centre,
+        &mut scene.new,
         &[],
         &frozen,
         |_| ControlFlow::Continue(()),
     )
     .unwrap();
     assert_eq!(r.steps, 10);
-    assert_eq!(shared_blob(&base).unwrap(), shared_before);
+    assert_eq!(shared_blob(&scene.base).unwrap(), shared_before);
 }
 
 /// Head-only training on a buffer of frozen features: the new scene's backbone tensors stay
 /// exactly the init scene's, its held-out error falls, no other blob changes.
 #[test]
 fn buffered_features_train_the_head_alone() {
-    let NewScene { mut base, mut new, heldout, centre } = new_scene();
-    let shared_before = shared_blob(&base).unwrap();
-    let scene_before = scene_blob(&base, 1, DType::F32).unwrap();
+    let mut scene = new_scene();
+    let shared_before = shared_blob(&scene.base).unwrap();
+    let scene_before = scene_blob(&scene.base, 1, DType::F32).unwrap();
     let config = FinetuneConfig {
         max_steps: 400,
         eval_every: 50,
@@ -341,55 +348,45 @@ fn buffered_features_train_the_head_alone() {
         ..FinetuneConfig::default()
     };
     let (mut cached, mut first_error, mut checkpoints) = (0, None, 0);
-    let report = add_scene(
-        &mut base,
-        "c",
-        SceneInit::FromScene(1),
-        centre,
-        &mut new,
-        &heldout,
-        &config,
-        |e| {
-            match e {
-                FinetuneEvent::Caching { done, views } => {
-                    assert!(done > cached && done <= views);
-                    cached = done;
-                }
-                FinetuneEvent::Step(p) => {
-                    first_error.get_or_insert(p.mean_error);
-                }
-                FinetuneEvent::Checkpoint { scene, at, .. } => {
-                    assert_eq!((scene, at.on_buffer), (2, true));
-                    assert_eq!(at.steps, checkpoints + 1);
-                    checkpoints += 1;
-                }
+    let report = scene.add(&config, |e| {
+        match e {
+            FinetuneEvent::Caching { done, views } => {
+                assert!(done > cached && done <= views);
+                cached = done;
             }
-            ControlFlow::Continue(())
-        },
-    )
-    .unwrap();
+            FinetuneEvent::Step(p) => {
+                first_error.get_or_insert(p.mean_error);
+            }
+            FinetuneEvent::Checkpoint { scene: index, at, .. } => {
+                assert_eq!((index, at.on_buffer), (2, true));
+                assert_eq!(at.steps, checkpoints + 1);
+                checkpoints += 1;
+            }
+        }
+        ControlFlow::Continue(())
+    });
     assert_eq!((cached, report.steps, checkpoints), (24, 400, 400));
     let best = report.best_heldout_error.unwrap();
     let first = first_error.unwrap();
     assert!(best < 0.5 * first, "held-out error {best} not below half the first batch's {first}");
-    for (key, p) in base.store.iter().filter(|(k, _)| k.scene == Some(2)) {
+    for (key, p) in scene.base.store.iter().filter(|(k, _)| k.scene == Some(2)) {
         if key.name.starts_with("backbone.") {
-            let from = base.store.tensor(&Key::scene(1, &key.name)).unwrap();
+            let from = scene.base.store.tensor(&Key::scene(1, &key.name)).unwrap();
             assert_eq!(to_vec(p.var.as_tensor()), to_vec(&from), "{} changed", key.name);
         }
     }
-    assert_eq!(shared_blob(&base).unwrap(), shared_before);
-    assert_eq!(scene_blob(&base, 1, DType::F32).unwrap(), scene_before);
+    assert_eq!(shared_blob(&scene.base).unwrap(), shared_before);
+    assert_eq!(scene_blob(&scene.base, 1, DType::F32).unwrap(), scene_before);
     // With half the budget on the buffer, the second half trains the backbone on frames.
     let buffer = BufferConfig { share: 0.5, ..config.buffer.unwrap() };
     let two_phase =
         FinetuneConfig { max_steps: 20, buffer: Some(buffer), checkpoint_every: None, ..config };
     let r = add_scene(
-        &mut base,
+        &mut scene.base,
         "d",
         SceneInit::FromScene(1),
-        centre,
-        &mut new,
+        scene.centre,
+        &mut scene.new,
         &[],
         &two_phase,
         |_| ControlFlow::Continue(()),
@@ -398,7 +395,7 @@ fn buffered_features_train_the_head_alone() {
     assert_eq!(r.steps, 20);
     let stem = "backbone.stem.bn.gamma";
     let (init, trained) = (Key::scene(1, stem), Key::scene(3, stem));
-    let value = |k: &Key| to_vec(&base.store.tensor(k).unwrap());
+    let value = |k: &Key| to_vec(&scene.base.store.tensor(k).unwrap());
     assert_ne!(value(&init), value(&trained), "the frame phase did not train the backbone");
-    assert_eq!(shared_blob(&base).unwrap(), shared_before);
+    assert_eq!(shared_blob(&scene.base).unwrap(), shared_before);
 }

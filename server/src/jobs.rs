@@ -26,7 +26,7 @@ use ofvl_model::localize::{LocalizeOptions, evaluate};
 use ofvl_model::net::finetune::{BufferConfig, FinetuneEvent, FinetuneReport, ResumePoint};
 use ofvl_model::net::{InferenceNet, MultiSceneNet, SceneInit, export};
 use ofvl_model::new_scene::{NewSceneOptions, learn_scene, test_frames};
-use ofvl_registry::{Job, NewScene, Registry};
+use ofvl_registry::{BaseModel, Job, NewScene, Registry};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
@@ -262,37 +262,13 @@ impl Worker {
             .base_model_blob(&request.base_model_id)
             .await
             .map_err(|e| format!("base model: {e}"))?;
-        let scenes = self.registry.catalogue().scenes().await.map_err(|e| e.to_string())?;
-        let mut base_scenes: Vec<_> =
-            scenes.into_iter().filter(|s| s.base_model_id == base.id).collect();
-        base_scenes.sort_by_key(|s| s.created_at);
-        let init_scene = match &request.init {
-            Some(name) => Some(
-                base_scenes
-                    .iter()
-                    .find(|s| &s.name == name)
-                    .ok_or_else(|| format!("no scene {name:?} on base model {}", base.name))?,
-            ),
-            None => base_scenes.first(),
-        };
-        let init = match init_scene {
-            Some(scene) => {
-                let (_, bytes) = self
-                    .registry
-                    .scene_blob(&scene.id, None)
-                    .await
-                    .map_err(|e| format!("scene {}: {e}", scene.name))?;
-                Some((scene.name.clone(), bytes))
-            }
-            None => None,
-        };
         // An earlier attempt's checkpoint replaces the initial tensors and shortens the budget.
         let (init, resume) = match self.checkpoint(job).await {
             Some((bytes, at)) => {
                 tracing::info!(job = %job.id, steps = at.steps, "resuming from a checkpoint");
                 (Some((CHECKPOINT_SCENE.to_owned(), bytes)), Some(at))
             }
-            None => (init, None),
+            None => (self.init_scene(request, &base).await?, None),
         };
 
         let link = Arc::new(JobLink::default());
@@ -334,6 +310,35 @@ impl Worker {
         }
     }
 
+    /// The existing scene (name and blob) a new scene starts from: the one the request
+    /// names, else the base model's first; `None` when the base has no scene.
+    async fn init_scene(
+        &self,
+        request: &FineTuneRequest,
+        base: &BaseModel,
+    ) -> Result<Option<(String, Bytes)>, String> {
+        let scenes = self.registry.catalogue().scenes().await.map_err(|e| e.to_string())?;
+        let mut base_scenes: Vec<_> =
+            scenes.into_iter().filter(|s| s.base_model_id == base.id).collect();
+        base_scenes.sort_by_key(|s| s.created_at);
+        let init_scene = match &request.init {
+            Some(name) => Some(
+                base_scenes
+                    .iter()
+                    .find(|s| &s.name == name)
+                    .ok_or_else(|| format!("no scene {name:?} on base model {}", base.name))?,
+            ),
+            None => base_scenes.first(),
+        };
+        let Some(scene) = init_scene else { return Ok(None) };
+        let (_, bytes) = self
+            .registry
+            .scene_blob(&scene.id, None)
+            .await
+            .map_err(|e| format!("scene {}: {e}", scene.name))?;
+        Ok(Some((scene.name.clone(), bytes)))
+    }
+
     /// The job's checkpoint from an earlier attempt, if it has a usable one.
     async fn checkpoint(&self, job: &Job) -> Option<(Bytes, ResumePoint)> {
         let checkpoint = job.checkpoint.as_ref()?;
@@ -368,8 +373,9 @@ impl Worker {
     }
 }
 
-/// The name a checkpoint's tensors load under, as the scene a resumed job starts from.
-const CHECKPOINT_SCENE: &str = "checkpoint";
+/// The name a checkpoint's tensors load under, as the scene a resumed job starts from; no
+/// scene can have it (names are letters, digits, '-', '_' and '.').
+const CHECKPOINT_SCENE: &str = "<checkpoint>";
 
 /// What a job's training thread and its async task share.
 #[derive(Default)]
@@ -541,5 +547,83 @@ impl Run<'_> {
             summary,
             resumed_from_step: self.resume.map(|at| at.steps),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn request() -> FineTuneRequest {
+        FineTuneRequest {
+            scene_id: "id".into(),
+            name: "room".into(),
+            base_model_id: "base".into(),
+            dataset: PathBuf::from("/nowhere"),
+            cleanup: None,
+            init: None,
+            max_steps: 1000,
+            max_minutes: Some(10.0),
+            eval_frames: None,
+        }
+    }
+
+    fn options(resume: Option<ResumePoint>) -> NewSceneOptions {
+        let (request, link) = (request(), JobLink::default());
+        let run = Run { request: &request, resume, checkpoint_every: Duration::ZERO, link: &link };
+        run.options()
+    }
+
+    #[test]
+    fn a_resumed_attempt_gets_what_is_left_of_the_budget() {
+        let fresh = options(None);
+        assert_eq!((fresh.max_steps, fresh.max_time), (1000, Some(Duration::from_secs(600))));
+        assert_eq!(fresh.buffer, NewSceneOptions::default().buffer);
+
+        let at = ResumePoint { steps: 400, elapsed_s: 150.0, budget_used: 0.4, on_buffer: true };
+        let resumed = options(Some(at));
+        assert_eq!((resumed.max_steps, resumed.max_time), (600, Some(Duration::from_secs(450))));
+        // Still on the buffer: the whole rest (default share 1) stays on it.
+        assert_eq!(resumed.buffer.map(|b| b.share), Some(1.0));
+        let on_frames = options(Some(ResumePoint { on_buffer: false, ..at }));
+        assert_eq!(on_frames.buffer, None);
+    }
+
+    #[test]
+    fn resume_points_add_up_over_attempts() {
+        let (request, link) = (request(), JobLink::default());
+        let first = ResumePoint { steps: 400, elapsed_s: 150.0, budget_used: 0.4, on_buffer: true };
+        let run = Run {
+            request: &request,
+            resume: Some(first),
+            checkpoint_every: Duration::ZERO,
+            link: &link,
+        };
+        let later = run.total(ResumePoint {
+            steps: 300,
+            elapsed_s: 90.0,
+            budget_used: 0.5,
+            on_buffer: false,
+        });
+        assert_eq!((later.steps, later.elapsed_s, later.on_buffer), (700, 240.0, false));
+        assert!((later.budget_used - 0.7).abs() < 1e-12, "{}", later.budget_used);
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn job_threads_run_at_the_budget_s_priority() {
+        fn own_nice() -> i32 {
+            // SAFETY: reads the calling thread's own priority.
+            unsafe {
+                let tid = libc::syscall(libc::SYS_gettid) as libc::id_t;
+                libc::getpriority(libc::PRIO_PROCESS, tid)
+            }
+        }
+        let before = own_nice();
+        // 19, the lowest priority, is one any thread may take.
+        let budget = ComputeBudget { threads: 2, nice: 19 };
+        let (threads, nice) = budget.run(|| (rayon::current_num_threads(), own_nice())).unwrap();
+        assert_eq!((threads, nice), (2, 19));
+        assert_eq!(own_nice(), before, "the caller's thread keeps its priority");
     }
 }

@@ -49,6 +49,9 @@ pub struct AddSceneArgs {
     /// Evaluate the held-out frames every this many steps.
     #[arg(long, default_value_t = 500)]
     eval_every: usize,
+    /// Stop after this many evaluations without improvement (0: never).
+    #[arg(long, default_value_t = 10)]
+    patience: usize,
     /// Train the head alone on the frozen features of this many augmented views, computed
     /// once (0: train the scene's backbone tensors and head on frames; at most 8 views per
     /// training frame are used).
@@ -91,6 +94,7 @@ pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
         seed: args.seed,
         holdout_every: args.holdout_every,
         eval_every: args.eval_every,
+        patience: args.patience,
         checkpoint_every: None,
         buffer: (args.buffer_views > 0).then_some(BufferConfig {
             views: args.buffer_views,
