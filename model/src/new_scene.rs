@@ -59,6 +59,7 @@ impl Default for NewSceneOptions {
             patience: 10,
             buffer: Some(BufferConfig {
                 views: 2048,
+                cells_per_step: 1024,
                 adapt_bn_batches: 30,
                 ..BufferConfig::default()
             }),

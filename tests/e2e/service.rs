@@ -344,7 +344,7 @@ async fn interrupted_job_resumes_from_its_checkpoint() {
     let root = fixture.scenes[0].parent().unwrap();
     let service = Service::start_with(Catalogue::Sqlite, &fixture.model, root, None).await;
     let path = fixture.scenes[1].display().to_string();
-    let body = json!({ "name": "resumed", "path": path, "max_steps": 400 });
+    let body = json!({ "name": "resumed", "path": path, "max_steps": 3000 });
     let accepted = service.post_json("/v1/scenes", &body).await;
     let job_id = accepted["job_id"].as_str().expect("job_id").to_owned();
     let catalogue = service.registry.catalogue().clone();

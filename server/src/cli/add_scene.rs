@@ -30,8 +30,8 @@ pub struct AddSceneArgs {
     /// BN, SE and head; default: the base's first scene.
     #[arg(long)]
     init: Option<String>,
-    /// Step budget (optimizer steps: on the feature buffer a step takes about 30 ms on 2
-    /// cores, on frames about 0.2 s).
+    /// Step budget (optimizer steps: on the feature buffer a step of 1024 cells takes about
+    /// 10 ms on 2 cores, on frames about 0.2 s).
     #[arg(long, default_value_t = 20_000)]
     steps: usize,
     /// Wall-time budget in minutes (whichever budget runs out first ends training).
@@ -58,7 +58,7 @@ pub struct AddSceneArgs {
     #[arg(long, default_value_t = 2048)]
     buffer_views: usize,
     /// Cells per step when training on the feature buffer.
-    #[arg(long, default_value_t = 4096)]
+    #[arg(long, default_value_t = 1024)]
     cells_per_step: usize,
     /// Share of the budget spent on the feature buffer; the rest trains the scene's
     /// backbone tensors and head on frames.
