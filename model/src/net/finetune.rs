@@ -25,6 +25,7 @@ use crate::net::loss::coord_loss;
 use crate::net::model::{MultiSceneNet, SceneInit};
 use crate::net::optim::{AdamW, AdamWConfig};
 use crate::net::params::{Key, Role};
+use crate::net::schedule::CosineSchedule;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FinetuneConfig {
@@ -224,6 +225,13 @@ pub fn add_scene(
     };
     let frame_keys = trainable(net, config.frozen_units);
     let head_keys = trainable(net, units);
+    // Each phase warms up and anneals on its own, over its share of the budget.
+    let schedule = CosineSchedule {
+        base: config.lr,
+        warmup: config.warmup,
+        total: config.max_steps,
+        final_fraction: config.final_lr_fraction,
+    };
     let mut opt = AdamW::new(config.adamw);
     let snapshot = |net: &MultiSceneNet| -> Result<Vec<(Key, Tensor)>, Error> {
         net.store
@@ -246,7 +254,7 @@ pub fn add_scene(
         }
         let phase_end = buffer.as_ref().map_or(1.0, |(_, b)| b.share.min(1.0));
         let within = (used - phase_start) / (phase_end - phase_start).max(1e-9);
-        let lr = rate(config, phase_steps, within);
+        let lr = schedule.lr_at(phase_steps, within);
         phase_steps += 1;
         let (loss, keys) = match &buffer {
             Some((buffer, b)) => {
@@ -365,14 +373,4 @@ fn budget_used(steps: usize, config: &FinetuneConfig, elapsed: Duration) -> f64 
     let by_steps = steps as f64 / config.max_steps.max(1) as f64;
     let by_time = config.max_time.map_or(0.0, |t| elapsed.as_secs_f64() / t.as_secs_f64());
     by_steps.max(by_time)
-}
-
-/// The learning rate `phase_steps` steps into a phase that is `within` (0..1) done: linear
-/// warm-up over `config.warmup` steps, then cosine annealing to `final_lr_fraction`.
-fn rate(config: &FinetuneConfig, phase_steps: usize, within: f64) -> f64 {
-    if phase_steps < config.warmup {
-        return config.lr * (phase_steps + 1) as f64 / config.warmup as f64;
-    }
-    let cosine = 0.5 * (1.0 + (std::f64::consts::PI * within.clamp(0.0, 1.0)).cos());
-    config.lr * (config.final_lr_fraction + (1.0 - config.final_lr_fraction) * cosine)
 }

@@ -4,10 +4,7 @@ use std::ops::ControlFlow;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::Context;
-use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use ofvl_model::model_dir::ModelDir;
 use ofvl_model::net::SceneInit;
 use ofvl_model::net::finetune::{BufferConfig, FinetuneEvent};
 use ofvl_model::new_scene::{NewSceneOptions, learn_scene};
@@ -71,14 +68,8 @@ pub struct AddSceneArgs {
 }
 
 pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
-    let device = Device::Cpu;
-    let dir = ModelDir::new(&args.base);
-    let (mut net, _) =
-        dir.load(&device).with_context(|| format!("loading base model {}", args.base.display()))?;
-    let name = match &args.name {
-        Some(name) => name.clone(),
-        None => super::folder_name(&args.scene)?,
-    };
+    let (dir, mut net) = super::load_model(&args.base)?;
+    let name = super::scene_name(args.name.as_deref(), &args.scene)?;
     let init = match args.init.as_deref() {
         Some("fresh") => SceneInit::Fresh { seed: args.seed },
         Some(existing) => SceneInit::FromScene(net.scene_index(existing)?),

@@ -2,11 +2,9 @@
 
 use std::path::PathBuf;
 
-use anyhow::Context;
-use candle_core::{DType, Device};
+use candle_core::DType;
 use indicatif::{ProgressBar, ProgressStyle};
 use ofvl_model::localize::{LocalizeOptions, evaluate};
-use ofvl_model::model_dir::ModelDir;
 use ofvl_model::net::InferenceNet;
 use ofvl_model::new_scene::test_frames;
 use ofvl_model::pose::metrics::Threshold;
@@ -47,13 +45,8 @@ fn parse_threshold(text: &str) -> Result<Threshold, String> {
 }
 
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
-    let dir = ModelDir::new(&args.base);
-    let (net, _) =
-        dir.load(&Device::Cpu).with_context(|| format!("loading model {}", args.base.display()))?;
-    let name = match &args.name {
-        Some(name) => name.clone(),
-        None => super::folder_name(&args.scene)?,
-    };
+    let (dir, net) = super::load_model(&args.base)?;
+    let name = super::scene_name(args.name.as_deref(), &args.scene)?;
     let scene = net.scene_index(&name)?;
     let net = InferenceNet::new(&net, scene, DType::F32)?;
     let frames = test_frames(&args.scene, args.max_frames)?;

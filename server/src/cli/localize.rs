@@ -3,10 +3,9 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
-use candle_core::{DType, Device};
+use candle_core::DType;
 use ofvl_model::camera::Intrinsics;
 use ofvl_model::localize::{LocalizeOptions, PoseReport, localize};
-use ofvl_model::model_dir::ModelDir;
 use ofvl_model::net::InferenceNet;
 use serde_json::json;
 
@@ -37,9 +36,7 @@ pub struct LocalizeArgs {
 }
 
 pub fn run(args: &LocalizeArgs) -> anyhow::Result<()> {
-    let dir = ModelDir::new(&args.base);
-    let (net, _) =
-        dir.load(&Device::Cpu).with_context(|| format!("loading model {}", args.base.display()))?;
+    let (_, net) = super::load_model(&args.base)?;
     let scene = net.scene_index(&args.scene)?;
     let net = InferenceNet::new(&net, scene, DType::F32)?;
     let options = LocalizeOptions::default();

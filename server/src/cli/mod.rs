@@ -3,8 +3,11 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use candle_core::Device;
 use clap::{Parser, Subcommand};
 use ofvl_model::dataset::Dataset;
+use ofvl_model::model_dir::ModelDir;
+use ofvl_model::net::MultiSceneNet;
 
 mod add_scene;
 mod backends;
@@ -60,6 +63,22 @@ impl Cli {
             Command::Localize(args) => localize::run(&args),
             Command::LearningCurve(args) => learning_curve::run(&args),
         }
+    }
+}
+
+/// The model folder at `base` and the network it holds, on the CPU.
+fn load_model(base: &Path) -> anyhow::Result<(ModelDir, MultiSceneNet)> {
+    let dir = ModelDir::new(base);
+    let (net, _) =
+        dir.load(&Device::Cpu).with_context(|| format!("loading model {}", base.display()))?;
+    Ok((dir, net))
+}
+
+/// The scene name a command was given, else the scene folder's own name.
+fn scene_name(name: Option<&str>, folder: &Path) -> anyhow::Result<String> {
+    match name {
+        Some(name) => Ok(name.to_owned()),
+        None => folder_name(folder),
     }
 }
 
