@@ -44,8 +44,7 @@ impl FeatureBuffer {
         rng: &mut ChaCha8Rng,
         mut on_view: impl FnMut(usize) -> ControlFlow<()>,
     ) -> Result<Self, Error> {
-        let channels = net.config().feature_channels();
-        let mut buffer = FeatureBuffer { channels, features: Vec::new(), coords: Vec::new() };
+        let mut buffer = FeatureBuffer::new(net.config().feature_channels());
         let units = net.backbone().units();
         let mut done = 0;
         while done < views && (done == 0 || deadline.is_none_or(|d| Instant::now() < d)) {
@@ -64,8 +63,13 @@ impl FeatureBuffer {
         Ok(buffer)
     }
 
+    /// An empty buffer for features of `channels` channels.
+    pub fn new(channels: usize) -> Self {
+        FeatureBuffer { channels, features: Vec::new(), coords: Vec::new() }
+    }
+
     /// Appends the valid cells of features [B, C, h, w], coords [B, 3, h, w], mask [B, 1, h, w].
-    fn push(&mut self, features: &Tensor, coords: &Tensor, mask: &Tensor) -> Result<(), Error> {
+    pub fn push(&mut self, features: &Tensor, coords: &Tensor, mask: &Tensor) -> Result<(), Error> {
         let (b, c, h, w) = features.dims4()?;
         if c != self.channels {
             return Err(Error::InvalidInput(format!(
@@ -98,6 +102,20 @@ impl FeatureBuffer {
 
     pub fn is_empty(&self) -> bool {
         self.coords.is_empty()
+    }
+
+    pub fn channels(&self) -> usize {
+        self.channels
+    }
+
+    /// Every cell's features, `channels()` values per cell.
+    pub fn features(&self) -> &[f32] {
+        &self.features
+    }
+
+    /// Every cell's ground-truth world coordinate, 3 values per cell.
+    pub fn coords(&self) -> &[f32] {
+        &self.coords
     }
 
     /// `n` cells drawn uniformly with replacement, as (features [1, C, 1, n], coordinates

@@ -1,6 +1,7 @@
 //! `ofvl train-base`: joint multi-scene training of a base model, resumable.
 
 use std::path::PathBuf;
+use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use candle_core::Device;
@@ -69,6 +70,15 @@ pub struct TrainBaseArgs {
     /// Start afresh even if OUT holds a checkpoint.
     #[arg(long)]
     restart: bool,
+    /// Stop this run after this many minutes of training, with a checkpoint (a later run
+    /// resumes from it): for training in the background across several runs.
+    #[arg(long)]
+    minutes: Option<f64>,
+    /// Stop once the learning curve's test cell error has not improved for this many
+    /// checkpoints in a row (counted over resumed runs too): training "as long as it keeps
+    /// improving". Needs --curve-frames above 0.
+    #[arg(long)]
+    patience: Option<usize>,
 }
 
 pub fn run(args: &TrainBaseArgs) -> anyhow::Result<()> {
@@ -130,9 +140,14 @@ pub fn run(args: &TrainBaseArgs) -> anyhow::Result<()> {
     let mut refs: Vec<&mut dyn SampleSource> =
         sources.iter_mut().map(|s| s as &mut dyn SampleSource).collect();
     let checkpoint_every = args.checkpoint_every.max(1);
+    if args.patience.is_some() && args.curve_frames == 0 {
+        bail!("--patience needs the learning curve: --curve-frames above 0");
+    }
+    let deadline = args.minutes.map(|m| Instant::now() + Duration::from_secs_f64(m * 60.0));
     let mut curve = LearningCurve::open(&dir, &scenes, args.curve_frames)?;
     let mut errors = Vec::new();
     let mut window = Vec::new();
+    let mut stopped = None;
     while trainer.steps_done() < args.steps {
         let stats = trainer.step(&mut refs)?;
         let step = trainer.steps_done();
@@ -144,7 +159,8 @@ pub fn run(args: &TrainBaseArgs) -> anyhow::Result<()> {
                 / stats.mean_error.len().max(1) as f64,
         );
         errors = stats.mean_error;
-        if step % checkpoint_every == 0 || step == args.steps {
+        let out_of_time = deadline.is_some_and(|d| Instant::now() >= d);
+        if step % checkpoint_every == 0 || step == args.steps || out_of_time {
             trainer.save_checkpoint(&dir.checkpoint_path())?;
             dir.save(&trainer.net, &manifest(step))?;
             let train_error = window.iter().sum::<f64>() / window.len().max(1) as f64;
@@ -155,16 +171,31 @@ pub fn run(args: &TrainBaseArgs) -> anyhow::Result<()> {
                 let csv = std::fs::read_to_string(&curve.path)?;
                 super::learning_curve::write(&csv, docs)?;
             }
+            let stale = curve.checkpoints_since_best()?;
+            if let Some(patience) = args.patience.filter(|&p| stale >= p) {
+                stopped = Some(format!(
+                    "stopped: no better test cell error in the last {patience} checkpoints"
+                ));
+                break;
+            }
+        }
+        if out_of_time {
+            stopped = Some(format!(
+                "paused after {} minutes; rerun to resume",
+                args.minutes.unwrap_or(0.0)
+            ));
+            break;
         }
     }
     bar.finish_and_clear();
     println!(
-        "trained {} scenes for {} steps into {}: mean cell error {:?} m, {:.0}% of layers shared",
+        "trained {} scenes for {} steps into {}: mean cell error {:?} m, {:.0}% of layers shared{}",
         names.len(),
         trainer.steps_done(),
         args.out.display(),
         errors,
-        100.0 * trainer.net.shared_fraction()?
+        100.0 * trainer.net.shared_fraction()?,
+        stopped.map_or(String::new(), |s| format!("; {s}"))
     );
     Ok(())
 }
@@ -199,7 +230,7 @@ fn train_config(args: &TrainBaseArgs) -> TrainConfig {
 struct LearningCurve {
     path: PathBuf,
     frames: Vec<Vec<ofvl_model::dataset::Frame>>,
-    started: std::time::Instant,
+    started: Instant,
     earlier_seconds: f64,
 }
 
@@ -221,7 +252,7 @@ impl LearningCurve {
                 .map(|(_, folder)| ofvl_model::new_scene::test_frames(folder, Some(frames)))
                 .collect::<Result<_, _>>()?
         };
-        Ok(LearningCurve { path, frames, started: std::time::Instant::now(), earlier_seconds })
+        Ok(LearningCurve { path, frames, started: Instant::now(), earlier_seconds })
     }
 
     /// Evaluates and appends one row; returns it as a line for the log.
@@ -266,5 +297,48 @@ impl LearningCurve {
             .and_then(|mut f| f.write_all(text.as_bytes()))
             .with_context(|| format!("writing {}", self.path.display()))?;
         Ok(format!("learning curve: {row}"))
+    }
+
+    /// Rows recorded since the one with the lowest test cell error (0 when the last row is
+    /// the best), over every run that appended to the file.
+    fn checkpoints_since_best(&self) -> anyhow::Result<usize> {
+        let text = std::fs::read_to_string(&self.path)
+            .with_context(|| format!("reading {}", self.path.display()))?;
+        let errors: Vec<f64> =
+            text.lines().skip(1).filter_map(|line| line.split(',').nth(4)?.parse().ok()).collect();
+        let best =
+            errors.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)).map_or(0, |(i, _)| i);
+        Ok(errors.len().saturating_sub(best + 1))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn curve_with(test_errors: &[f64]) -> (tempfile::TempDir, LearningCurve) {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("learning-curve.csv");
+        let mut text = format!("{}\n", LearningCurve::HEADER);
+        for (i, e) in test_errors.iter().enumerate() {
+            text.push_str(&format!("{},{},1e-3,1.0,{e},0.0,1.0\n", 200 * (i + 1), 60 * (i + 1)));
+        }
+        std::fs::write(&path, text).unwrap();
+        let curve = LearningCurve {
+            path,
+            frames: Vec::new(),
+            started: Instant::now(),
+            earlier_seconds: 0.0,
+        };
+        (dir, curve)
+    }
+
+    #[test]
+    fn patience_counts_checkpoints_since_the_best_test_error() {
+        assert_eq!(curve_with(&[1.5, 1.2, 1.0]).1.checkpoints_since_best().unwrap(), 0);
+        assert_eq!(curve_with(&[1.5, 0.9, 1.0, 1.1]).1.checkpoints_since_best().unwrap(), 2);
+        // A tie is no improvement.
+        assert_eq!(curve_with(&[1.0, 1.0]).1.checkpoints_since_best().unwrap(), 1);
+        assert_eq!(curve_with(&[]).1.checkpoints_since_best().unwrap(), 0);
     }
 }
