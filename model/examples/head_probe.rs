@@ -10,12 +10,14 @@
 //!     cargo run --release -p ofvl-model --example head_probe -- \
 //!         BASE SCENE_DIR SECONDS CELLS_PER_STEP LR WIDTHS...   # e.g. 128,128 256,256,256
 use std::error::Error;
+use std::ops::ControlFlow;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Module, Optimizer, VarBuilder, VarMap};
 use ofvl_model::dataset::{AugmentationRanges, Dataset, Split};
 use ofvl_model::model_dir::ModelDir;
+use ofvl_model::net::MultiSceneNet;
 use ofvl_model::net::data::{Batch, FrameSource, SampleSource};
 use ofvl_model::net::feature_buffer::FeatureBuffer;
 use ofvl_model::new_scene::test_frames;
@@ -40,6 +42,21 @@ impl Cells {
         }
         Ok((Tensor::from_vec(f, (idx.len(), c), dev)?, Tensor::from_vec(x, (idx.len(), 3), dev)?))
     }
+}
+
+/// The cells of the given frames of `source`, without augmentation.
+fn frame_cells(
+    net: &MultiSceneNet,
+    source: &FrameSource,
+    indices: impl Iterator<Item = usize>,
+) -> Result<FeatureBuffer, Box<dyn Error>> {
+    let mut cells = FeatureBuffer::new(net.config().feature_channels());
+    for i in indices {
+        let b = Batch::stack(&[source.sample_at(i)?])?;
+        let f = net.forward_units(&b.image, 0, 0..net.backbone().units(), false)?;
+        cells.push(&f, &b.coords, &b.mask)?;
+    }
+    Ok(cells)
 }
 
 fn main() -> Result<(), Box<dyn Error>> {
@@ -71,30 +88,14 @@ fn main() -> Result<(), Box<dyn Error>> {
         let b = Batch::draw(&mut source as &mut dyn SampleSource, 8, &mut rng)?;
         net.forward_units(&b.image, 0, 0..units, true)?;
     }
-    let c = net.config().feature_channels();
-    let mut train = FeatureBuffer::new(c);
     let views = (8 * nframes).min(2048);
-    let mut done = 0;
-    while done < views {
-        let b = Batch::draw(&mut source as &mut dyn SampleSource, 8, &mut rng)?;
-        let f = net.forward_units(&b.image, 0, 0..units, false)?;
-        train.push(&f, &b.coords, &b.mask)?;
-        done += 8;
-    }
-    let mut plain = FeatureBuffer::new(c);
-    for i in (0..nframes).step_by(6) {
-        let s = source.sample_at(i)?;
-        let b = Batch::stack(&[s])?;
-        let f = net.forward_units(&b.image, 0, 0..units, false)?;
-        plain.push(&f, &b.coords, &b.mask)?;
-    }
+    let train = FeatureBuffer::build(&net, 0, &mut source, views, 8, None, &mut rng, |_| {
+        ControlFlow::Continue(())
+    })?;
+    let c = train.channels();
+    let plain = frame_cells(&net, &source, (0..nframes).step_by(6))?;
     let test_source = FrameSource::new(test_frames(scene_dir, Some(100))?, size, None, &dev)?;
-    let mut test = FeatureBuffer::new(c);
-    for i in 0..test_source.frames().len() {
-        let b = Batch::stack(&[test_source.sample_at(i)?])?;
-        let f = net.forward_units(&b.image, 0, 0..units, false)?;
-        test.push(&f, &b.coords, &b.mask)?;
-    }
+    let test = frame_cells(&net, &test_source, 0..test_source.frames().len())?;
     println!(
         "buffer {} cells, plain-train {} cells, test {} cells, {:.1}s",
         train.len(),

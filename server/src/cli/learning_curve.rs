@@ -49,6 +49,18 @@ pub fn write(text: &str, dir: &Path) -> anyhow::Result<()> {
     write("learning-curve.svg", plot(&rows))
 }
 
+/// Rows recorded since the one with the lowest test cell error in the CSV `text` (0 when the
+/// last row is the best; a tie is no improvement): how long training has stopped improving.
+pub fn checkpoints_since_best(text: &str) -> anyhow::Result<usize> {
+    let rows = parse(text)?;
+    let best = rows
+        .iter()
+        .enumerate()
+        .min_by(|a, b| a.1.test_error.total_cmp(&b.1.test_error))
+        .map_or(0, |(i, _)| i);
+    Ok(rows.len().saturating_sub(best + 1))
+}
+
 fn parse(text: &str) -> anyhow::Result<Vec<Row>> {
     let mut lines = text.lines().filter(|l| !l.trim().is_empty());
     let header = lines.next().context("the CSV is empty")?;
@@ -190,6 +202,29 @@ mod tests {
         assert!(table.contains("| 750 | 9.7 min | 1.33e-3 | 1.292 m | 1.241 m | 25.0 % | 77 % |"));
         let svg = plot(&rows);
         assert_eq!(svg.matches("<polyline").count(), 3);
+    }
+
+    #[test]
+    fn patience_counts_checkpoints_since_the_best_test_error() {
+        let curve = |errors: &[f64]| {
+            let mut text = String::from(
+                "step,train_seconds,lr,train_cell_error_m,test_cell_error_m,test_5cm5deg,\
+                 shared_layers\n",
+            );
+            for (i, e) in errors.iter().enumerate() {
+                text.push_str(&format!(
+                    "{},{},1e-3,1.0,{e},0.0,1.0\n",
+                    200 * (i + 1),
+                    60 * (i + 1)
+                ));
+            }
+            checkpoints_since_best(&text).unwrap()
+        };
+        assert_eq!(curve(&[1.5, 1.2, 1.0]), 0);
+        assert_eq!(curve(&[1.5, 0.9, 1.0, 1.1]), 2);
+        // A tie is no improvement.
+        assert_eq!(curve(&[1.0, 1.0]), 1);
+        assert_eq!(curve(&[]), 0);
     }
 
     #[test]

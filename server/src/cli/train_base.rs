@@ -143,7 +143,7 @@ pub fn run(args: &TrainBaseArgs) -> anyhow::Result<()> {
     if args.patience.is_some() && args.curve_frames == 0 {
         bail!("--patience needs the learning curve: --curve-frames above 0");
     }
-    let deadline = args.minutes.map(|m| Instant::now() + Duration::from_secs_f64(m * 60.0));
+    let budget = args.minutes.map(|m| (m, Instant::now() + Duration::from_secs_f64(m * 60.0)));
     let mut curve = LearningCurve::open(&dir, &scenes, args.curve_frames)?;
     let mut errors = Vec::new();
     let mut window = Vec::new();
@@ -159,19 +159,20 @@ pub fn run(args: &TrainBaseArgs) -> anyhow::Result<()> {
                 / stats.mean_error.len().max(1) as f64,
         );
         errors = stats.mean_error;
-        let out_of_time = deadline.is_some_and(|d| Instant::now() >= d);
-        if step % checkpoint_every == 0 || step == args.steps || out_of_time {
+        let out_of_time = budget.filter(|&(_, deadline)| Instant::now() >= deadline);
+        if step % checkpoint_every == 0 || step == args.steps || out_of_time.is_some() {
             trainer.save_checkpoint(&dir.checkpoint_path())?;
             dir.save(&trainer.net, &manifest(step))?;
             let train_error = window.iter().sum::<f64>() / window.len().max(1) as f64;
             window.clear();
             let row = curve.record(&trainer.net, step, stats.lr, train_error)?;
             bar.suspend(|| eprintln!("{row}"));
+            let csv = std::fs::read_to_string(&curve.path)
+                .with_context(|| format!("reading {}", curve.path.display()))?;
             if let Some(docs) = &args.docs {
-                let csv = std::fs::read_to_string(&curve.path)?;
                 super::learning_curve::write(&csv, docs)?;
             }
-            let stale = curve.checkpoints_since_best()?;
+            let stale = super::learning_curve::checkpoints_since_best(&csv)?;
             if let Some(patience) = args.patience.filter(|&p| stale >= p) {
                 stopped = Some(format!(
                     "stopped: no better test cell error in the last {patience} checkpoints"
@@ -179,11 +180,8 @@ pub fn run(args: &TrainBaseArgs) -> anyhow::Result<()> {
                 break;
             }
         }
-        if out_of_time {
-            stopped = Some(format!(
-                "paused after {} minutes; rerun to resume",
-                args.minutes.unwrap_or(0.0)
-            ));
+        if let Some((minutes, _)) = out_of_time {
+            stopped = Some(format!("paused after {minutes} minutes; rerun to resume"));
             break;
         }
     }
@@ -297,48 +295,5 @@ impl LearningCurve {
             .and_then(|mut f| f.write_all(text.as_bytes()))
             .with_context(|| format!("writing {}", self.path.display()))?;
         Ok(format!("learning curve: {row}"))
-    }
-
-    /// Rows recorded since the one with the lowest test cell error (0 when the last row is
-    /// the best), over every run that appended to the file.
-    fn checkpoints_since_best(&self) -> anyhow::Result<usize> {
-        let text = std::fs::read_to_string(&self.path)
-            .with_context(|| format!("reading {}", self.path.display()))?;
-        let errors: Vec<f64> =
-            text.lines().skip(1).filter_map(|line| line.split(',').nth(4)?.parse().ok()).collect();
-        let best =
-            errors.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)).map_or(0, |(i, _)| i);
-        Ok(errors.len().saturating_sub(best + 1))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn curve_with(test_errors: &[f64]) -> (tempfile::TempDir, LearningCurve) {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("learning-curve.csv");
-        let mut text = format!("{}\n", LearningCurve::HEADER);
-        for (i, e) in test_errors.iter().enumerate() {
-            text.push_str(&format!("{},{},1e-3,1.0,{e},0.0,1.0\n", 200 * (i + 1), 60 * (i + 1)));
-        }
-        std::fs::write(&path, text).unwrap();
-        let curve = LearningCurve {
-            path,
-            frames: Vec::new(),
-            started: Instant::now(),
-            earlier_seconds: 0.0,
-        };
-        (dir, curve)
-    }
-
-    #[test]
-    fn patience_counts_checkpoints_since_the_best_test_error() {
-        assert_eq!(curve_with(&[1.5, 1.2, 1.0]).1.checkpoints_since_best().unwrap(), 0);
-        assert_eq!(curve_with(&[1.5, 0.9, 1.0, 1.1]).1.checkpoints_since_best().unwrap(), 2);
-        // A tie is no improvement.
-        assert_eq!(curve_with(&[1.0, 1.0]).1.checkpoints_since_best().unwrap(), 1);
-        assert_eq!(curve_with(&[]).1.checkpoints_since_best().unwrap(), 0);
     }
 }
