@@ -6,15 +6,15 @@
 
 use std::ops::ControlFlow;
 use std::path::Path;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use candle_core::Device;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::Error;
-use crate::dataset::{AugmentationRanges, Dataset, Split};
-use crate::net::data::{FrameSource, mean_coordinate};
+use crate::dataset::{AugmentationRanges, Dataset, NovelViewRanges, NovelViews, Split};
+use crate::net::data::{FrameSource, MixedSource, mean_coordinate};
 use crate::net::finetune::{
     BufferConfig, FinetuneConfig, FinetuneEvent, FinetuneReport, add_scene,
 };
@@ -22,6 +22,9 @@ use crate::net::{MultiSceneNet, SampleSource, SceneInit};
 
 /// The most augmented views of one training frame in a feature buffer.
 const MAX_VIEWS_PER_FRAME: usize = 8;
+/// The most training frames held in memory to render novel views from (about 0.35 MB each
+/// at the default preset's input size); larger captures are thinned evenly.
+const MAX_NOVEL_VIEW_FRAMES: usize = 1024;
 
 /// Budgets and knobs of learning a scene.
 #[derive(Debug, Clone, PartialEq)]
@@ -42,6 +45,10 @@ pub struct NewSceneOptions {
     pub buffer: Option<BufferConfig>,
     /// Report a checkpoint of the scene's tensors this often (see [`FinetuneEvent`]).
     pub checkpoint_every: Option<Duration>,
+    /// Share of the training views rendered from virtual cameras near the training frames
+    /// (see [`NovelViews`]); 0: augmented frames only.
+    pub novel_view_share: f64,
+    pub novel_view_ranges: NovelViewRanges,
 }
 
 impl Default for NewSceneOptions {
@@ -64,6 +71,8 @@ impl Default for NewSceneOptions {
                 ..BufferConfig::default()
             }),
             checkpoint_every: None,
+            novel_view_share: 0.0,
+            novel_view_ranges: NovelViewRanges::default(),
         }
     }
 }
@@ -81,6 +90,7 @@ pub fn learn_scene(
     if net.scenes().iter().any(|s| s == name) {
         return Err(Error::InvalidInput(format!("the model already has a scene {name:?}")));
     }
+    let started = Instant::now();
     let device = Device::Cpu;
     let frames = Dataset::open(dataset, Split::Train)?.frames;
     let every = options.holdout_every.max(2);
@@ -105,9 +115,22 @@ pub fn learn_scene(
         views: b.views.min(MAX_VIEWS_PER_FRAME * source.frames().len()),
         ..b
     });
+    let mut source: Box<dyn SampleSource> = if options.novel_view_share > 0.0 {
+        let novel = NovelViews::load(
+            source.frames(),
+            size,
+            MAX_NOVEL_VIEW_FRAMES,
+            options.novel_view_ranges,
+            AugmentationRanges::default(),
+        )?;
+        Box::new(MixedSource::new(source, novel, options.novel_view_share)?)
+    } else {
+        Box::new(source)
+    };
     let config = FinetuneConfig {
         max_steps: options.max_steps,
-        max_time: options.max_time,
+        // Loading the frames counts against the time budget.
+        max_time: options.max_time.map(|t| t.saturating_sub(started.elapsed())),
         batch_size: options.batch_size,
         lr: options.lr,
         eval_every: options.eval_every,
@@ -117,16 +140,7 @@ pub fn learn_scene(
         checkpoint_every: options.checkpoint_every,
         ..FinetuneConfig::default()
     };
-    add_scene(
-        net,
-        name,
-        init,
-        centre,
-        &mut source as &mut dyn SampleSource,
-        &heldout,
-        &config,
-        on_progress,
-    )
+    add_scene(net, name, init, centre, source.as_mut(), &heldout, &config, on_progress)
 }
 
 /// The test frames of a dataset, at most `max` of them evenly spread (all for `None`).
@@ -142,4 +156,51 @@ pub fn test_frames(
         }
         None => frames,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::net::NetConfig;
+    use crate::synth::{SynthConfig, write_dataset};
+
+    #[test]
+    fn a_scene_learns_from_novel_views() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = SynthConfig {
+            width: 96,
+            height: 64,
+            frames_per_sequence: 12,
+            ..SynthConfig::default()
+        };
+        let scene = write_dataset(dir.path(), 1, 5, &config, &|| {}).unwrap().remove(0);
+        let mut net = MultiSceneNet::new(NetConfig::tiny(), &["base"], 0, &Device::Cpu).unwrap();
+        let options = NewSceneOptions {
+            max_steps: 30,
+            eval_every: 10,
+            novel_view_share: 1.0,
+            buffer: Some(BufferConfig {
+                views: 32,
+                cells_per_step: 64,
+                adapt_bn_batches: 2,
+                ..BufferConfig::default()
+            }),
+            ..NewSceneOptions::default()
+        };
+        let report =
+            learn_scene(&mut net, "room", SceneInit::FromScene(0), &scene, &options, |_| {
+                ControlFlow::Continue(())
+            })
+            .unwrap();
+        assert_eq!(net.scenes(), ["base", "room"]);
+        assert_eq!(report.steps, 30);
+        assert!(report.best_heldout_error.is_some_and(f32::is_finite));
+
+        let wrong = NewSceneOptions { novel_view_share: 1.5, ..options };
+        let refused =
+            learn_scene(&mut net, "other", SceneInit::FromScene(0), &scene, &wrong, |_| {
+                ControlFlow::Continue(())
+            });
+        assert!(matches!(refused, Err(Error::InvalidInput(_))), "{refused:?}");
+    }
 }

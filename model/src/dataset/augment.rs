@@ -61,10 +61,17 @@ impl Augmentation {
             contrast: 1.0 + symmetric(rng, ranges.contrast as f64) as f32,
         }
     }
+
+    /// Applies the photometric part (contrast, then brightness) to normalised values.
+    pub fn apply_photometric(&self, data: &mut [f32]) {
+        for value in data {
+            *value = *value * self.contrast + self.brightness;
+        }
+    }
 }
 
 /// A uniform draw from [-limit, limit] (0 for a zero limit).
-fn symmetric(rng: &mut impl Rng, limit: f64) -> f64 {
+pub(super) fn symmetric(rng: &mut impl Rng, limit: f64) -> f64 {
     if limit > 0.0 { rng.random_range(-limit..limit) } else { 0.0 }
 }
 

@@ -91,7 +91,7 @@ impl Frame {
 }
 
 /// Resamples colour through `warp` (bilinear; outside the source: mid-grey) and applies
-/// brightness and contrast.
+/// the photometric augmentation.
 fn warp_colour(
     rgb: &RgbImage,
     intrinsics: &Intrinsics,
@@ -125,9 +125,6 @@ fn warp_colour(
             let (u, v) = sampling.source_point(x as f64, y as f64);
             // Within half a pixel of the border take the border pixels; beyond it, mid-grey.
             if !(u > -0.5 && v > -0.5 && u < last_x + 0.5 && v < last_y + 0.5) {
-                for channel in 0..3 {
-                    data[channel * plane + y * width + x] = augmentation.brightness;
-                }
                 continue;
             }
             let (u, v) = (u.clamp(0.0, last_x), v.clamp(0.0, last_y));
@@ -138,11 +135,10 @@ fn warp_colour(
                 let top = texel(x0, y0, channel) * (1.0 - fx) + texel(x1, y0, channel) * fx;
                 let bottom = texel(x0, y1, channel) * (1.0 - fx) + texel(x1, y1, channel) * fx;
                 let value = top * (1.0 - fy) + bottom * fy;
-                let normalised = value / 255.0 * 2.0 - 1.0;
-                data[channel * plane + y * width + x] =
-                    normalised * augmentation.contrast + augmentation.brightness;
+                data[channel * plane + y * width + x] = value / 255.0 * 2.0 - 1.0;
             }
         }
     }
+    augmentation.apply_photometric(&mut data);
     NetworkImage { width, height, data, intrinsics: warp.intrinsics }
 }

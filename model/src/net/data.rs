@@ -8,7 +8,7 @@ use candle_core::{Device, Tensor};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::dataset::{Augmentation, AugmentationRanges, Frame, TrainingSample};
+use crate::dataset::{Augmentation, AugmentationRanges, Frame, NovelViews, TrainingSample};
 
 use crate::Error;
 
@@ -112,6 +112,42 @@ impl SampleSource for FrameSource {
             None => Augmentation::NONE,
         };
         self.draw(index, &augmentation)
+    }
+}
+
+/// Virtual cameras drawn for one novel view before an augmented frame is taken instead.
+const NOVEL_VIEW_ATTEMPTS: usize = 8;
+
+/// Samples of which a share are views rendered from virtual cameras near the training frames
+/// ([`NovelViews`]), the rest augmented frames of a [`FrameSource`].
+pub struct MixedSource {
+    frames: FrameSource,
+    novel: NovelViews,
+    share: f64,
+}
+
+impl MixedSource {
+    /// `share` of the samples (in [0, 1]) are novel views.
+    pub fn new(frames: FrameSource, novel: NovelViews, share: f64) -> Result<Self, Error> {
+        if !(0.0..=1.0).contains(&share) {
+            return Err(Error::InvalidInput(format!(
+                "the share of novel views must lie in [0, 1], not {share}"
+            )));
+        }
+        Ok(MixedSource { frames, novel, share })
+    }
+}
+
+impl SampleSource for MixedSource {
+    fn sample(&mut self, rng: &mut ChaCha8Rng) -> Result<Sample, Error> {
+        if rng.random_bool(self.share) {
+            for _ in 0..NOVEL_VIEW_ATTEMPTS {
+                if let Some(sample) = self.novel.random(rng) {
+                    return to_sample(&sample, &self.frames.device);
+                }
+            }
+        }
+        self.frames.sample(rng)
     }
 }
 

@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressStyle};
+use ofvl_model::dataset::NovelViewRanges;
 use ofvl_model::net::SceneInit;
 use ofvl_model::net::finetune::{BufferConfig, FinetuneEvent};
 use ofvl_model::new_scene::{NewSceneOptions, learn_scene};
@@ -65,6 +66,13 @@ pub struct AddSceneArgs {
     /// statistics before the feature buffer is computed (0: keep the initial scene's).
     #[arg(long, default_value_t = 30)]
     adapt_bn_batches: usize,
+    /// Share of the training views rendered from virtual cameras up to --novel-view-offset
+    /// metres from a training camera, splatted from the training frames' colour and depth.
+    #[arg(long, default_value_t = 0.0)]
+    novel_views: f64,
+    /// Largest horizontal distance of a novel view's camera from a training camera (metres).
+    #[arg(long, default_value_t = NovelViewRanges::default().offset)]
+    novel_view_offset: f64,
 }
 
 pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
@@ -93,6 +101,11 @@ pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
             share: args.buffer_share,
             adapt_bn_batches: args.adapt_bn_batches,
         }),
+        novel_view_share: args.novel_views,
+        novel_view_ranges: NovelViewRanges {
+            offset: args.novel_view_offset,
+            ..NovelViewRanges::default()
+        },
     };
     let bar = ProgressBar::new(args.steps as u64);
     bar.set_style(ProgressStyle::with_template(
