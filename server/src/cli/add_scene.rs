@@ -67,7 +67,8 @@ pub struct AddSceneArgs {
     #[arg(long, default_value_t = 30)]
     adapt_bn_batches: usize,
     /// Share of the training views rendered from virtual cameras up to --novel-view-offset
-    /// metres from a training camera, splatted from the training frames' colour and depth.
+    /// metres from a training camera, splatted from the training frames' colour and depth;
+    /// helps where queries come from away from the captured path (docs/network.md).
     #[arg(long, default_value_t = 0.0)]
     novel_views: f64,
     /// Largest horizontal distance of a novel view's camera from a training camera (metres).
