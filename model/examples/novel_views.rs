@@ -2,15 +2,16 @@
 //! camera from the training frames alone (as add-scene's `--novel-views` does, at the
 //! default preset's input size) and compares it with the test frame itself: the share of
 //! cells the view gives ground truth for, how far that ground truth lies from the test
-//! frame's own, and the mean colour difference. Writes the first views next to the real
-//! frames as PNGs (rendered left, real right) to look at.
+//! frame's own, and the mean colour difference. Then draws random virtual cameras as
+//! add-scene does and reports how many are kept and how far they stand from the training
+//! cameras. Writes six test views (rendered left, real right) and six random views as PNGs.
 //!
 //!     cargo run --release -p ofvl-model --example novel_views -- SCENE_DIR OUT_DIR [FRAMES [OFFSET]]
 use std::error::Error;
 use std::path::PathBuf;
 
 use ofvl_model::dataset::{
-    Augmentation, AugmentationRanges, Dataset, NovelViewRanges, NovelViews, Split,
+    Augmentation, AugmentationRanges, Dataset, NovelViewConfig, NovelViews, Split,
 };
 use ofvl_model::net::NetConfig;
 use ofvl_model::new_scene::test_frames;
@@ -34,9 +35,9 @@ fn main() -> Result<(), Box<dyn Error>> {
     let size = (config.input_width, config.input_height);
     let train = Dataset::open(&scene, Split::Train)?.frames;
     let offset =
-        rest.get(1).map(|s| s.parse()).transpose()?.unwrap_or(NovelViewRanges::default().offset);
-    let random_ranges = NovelViewRanges { offset, ..NovelViewRanges::default() };
-    let ranges = NovelViewRanges { min_coverage: 0.0, ..random_ranges };
+        rest.get(1).map(|s| s.parse()).transpose()?.unwrap_or(NovelViewConfig::default().offset);
+    let random_ranges = NovelViewConfig { offset, ..NovelViewConfig::default() };
+    let ranges = NovelViewConfig { min_coverage: 0.0, ..random_ranges };
     let novel = NovelViews::load(&train, size, 1024, ranges, AugmentationRanges::default())?;
 
     let (mut coverage, mut errors, mut colour, mut refused) =
@@ -90,8 +91,8 @@ fn main() -> Result<(), Box<dyn Error>> {
         .enumerate()
         .map(|(index, view)| {
             if index < PICTURES {
-                let picture = side_by_side(&view.image.data, &view.image.data, size);
-                let _ = picture.save(out.join(format!("random-{index:03}.png")));
+                let _ = picture(&view.image.data, size)
+                    .save(out.join(format!("random-{index:03}.png")));
             }
             let centre = view.pose.translation.vector;
             train
@@ -109,15 +110,21 @@ fn main() -> Result<(), Box<dyn Error>> {
     Ok(())
 }
 
-/// Two network images (planes of x / 255 * 2 - 1) as one RGB picture.
-fn side_by_side(left: &[f32], right: &[f32], (width, height): (usize, usize)) -> image::RgbImage {
+/// A network image (planes of x / 255 * 2 - 1) as an RGB picture.
+fn picture(data: &[f32], (width, height): (usize, usize)) -> image::RgbImage {
     let plane = width * height;
-    image::RgbImage::from_fn(2 * width as u32, height as u32, |x, y| {
-        let (data, x) =
-            if (x as usize) < width { (left, x as usize) } else { (right, x as usize - width) };
-        let i = y as usize * width + x;
+    image::RgbImage::from_fn(width as u32, height as u32, |x, y| {
+        let i = y as usize * width + x as usize;
         image::Rgb(std::array::from_fn(|ch| {
             ((data[ch * plane + i] + 1.0) * 127.5).clamp(0.0, 255.0) as u8
         }))
     })
+}
+
+/// Two network images side by side.
+fn side_by_side(left: &[f32], right: &[f32], (width, height): (usize, usize)) -> image::RgbImage {
+    let mut both = image::RgbImage::new(2 * width as u32, height as u32);
+    image::imageops::replace(&mut both, &picture(left, (width, height)), 0, 0);
+    image::imageops::replace(&mut both, &picture(right, (width, height)), width as i64, 0);
+    both
 }

@@ -13,7 +13,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::Error;
-use crate::dataset::{AugmentationRanges, Dataset, NovelViewRanges, NovelViews, Split};
+use crate::dataset::{AugmentationRanges, Dataset, NovelViewConfig, NovelViews, Split};
 use crate::net::data::{FrameSource, MixedSource, mean_coordinate};
 use crate::net::finetune::{
     BufferConfig, FinetuneConfig, FinetuneEvent, FinetuneReport, add_scene,
@@ -48,7 +48,7 @@ pub struct NewSceneOptions {
     /// Share of the training views rendered from virtual cameras near the training frames
     /// (see [`NovelViews`]); 0: augmented frames only.
     pub novel_view_share: f64,
-    pub novel_view_ranges: NovelViewRanges,
+    pub novel_view_config: NovelViewConfig,
 }
 
 impl Default for NewSceneOptions {
@@ -72,7 +72,7 @@ impl Default for NewSceneOptions {
             }),
             checkpoint_every: None,
             novel_view_share: 0.0,
-            novel_view_ranges: NovelViewRanges::default(),
+            novel_view_config: NovelViewConfig::default(),
         }
     }
 }
@@ -90,7 +90,12 @@ pub fn learn_scene(
     if net.scenes().iter().any(|s| s == name) {
         return Err(Error::InvalidInput(format!("the model already has a scene {name:?}")));
     }
-    let started = Instant::now();
+    if !(0.0..=1.0).contains(&options.novel_view_share) {
+        return Err(Error::InvalidInput(format!(
+            "the share of novel views must lie in [0, 1], not {}",
+            options.novel_view_share
+        )));
+    }
     let device = Device::Cpu;
     let frames = Dataset::open(dataset, Split::Train)?.frames;
     let every = options.holdout_every.max(2);
@@ -115,12 +120,13 @@ pub fn learn_scene(
         views: b.views.min(MAX_VIEWS_PER_FRAME * source.frames().len()),
         ..b
     });
+    let loading = Instant::now();
     let mut source: Box<dyn SampleSource> = if options.novel_view_share > 0.0 {
         let novel = NovelViews::load(
             source.frames(),
             size,
             MAX_NOVEL_VIEW_FRAMES,
-            options.novel_view_ranges,
+            options.novel_view_config,
             AugmentationRanges::default(),
         )?;
         Box::new(MixedSource::new(source, novel, options.novel_view_share)?)
@@ -129,8 +135,8 @@ pub fn learn_scene(
     };
     let config = FinetuneConfig {
         max_steps: options.max_steps,
-        // Loading the frames counts against the time budget.
-        max_time: options.max_time.map(|t| t.saturating_sub(started.elapsed())),
+        // Loading the frames for novel views counts against the time budget.
+        max_time: options.max_time.map(|t| t.saturating_sub(loading.elapsed())),
         batch_size: options.batch_size,
         lr: options.lr,
         eval_every: options.eval_every,
@@ -195,6 +201,20 @@ mod tests {
         assert_eq!(net.scenes(), ["base", "room"]);
         assert_eq!(report.steps, 30);
         assert!(report.best_heldout_error.is_some_and(f32::is_finite));
+
+        // Novel views of this tiny scene at the tiny preset's size are drawn, not refused.
+        let frames = Dataset::open(&scene, Split::Train).unwrap().frames;
+        let size = (net.config().input_width, net.config().input_height);
+        let novel = NovelViews::load(
+            &frames,
+            size,
+            64,
+            options.novel_view_config,
+            AugmentationRanges::default(),
+        )
+        .unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        assert!((0..20).filter(|_| novel.random(&mut rng).is_some()).count() >= 5);
 
         let wrong = NewSceneOptions { novel_view_share: 1.5, ..options };
         let refused =

@@ -57,8 +57,16 @@ impl Augmentation {
                 symmetric(rng, ranges.shift * width as f64),
                 symmetric(rng, ranges.shift * height as f64),
             ],
+            ..Augmentation::random_photometric(rng, ranges)
+        }
+    }
+
+    /// A draw of the photometric part alone (no geometric change).
+    pub fn random_photometric(rng: &mut impl Rng, ranges: &AugmentationRanges) -> Augmentation {
+        Augmentation {
             brightness: symmetric(rng, ranges.brightness as f64) as f32,
             contrast: 1.0 + symmetric(rng, ranges.contrast as f64) as f32,
+            ..Augmentation::NONE
         }
     }
 

@@ -35,7 +35,7 @@ use std::path::{Path, PathBuf};
 pub use augment::{Augmentation, AugmentationRanges, Warp};
 pub use coords::{CoordGrid, STRIDE};
 pub use frame::{DepthMap, Frame, resized_intrinsics};
-pub use novel_view::{NovelViewRanges, NovelViews};
+pub use novel_view::{NovelViewConfig, NovelViews};
 pub use sample::{NetworkImage, TrainingSample, network_image, training_sample};
 pub use seven_scenes::{CALIBRATION_FILE, Calibration};
 

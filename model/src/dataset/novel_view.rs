@@ -15,7 +15,7 @@
 
 use std::f64::consts::TAU;
 
-use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix3, Point3, Translation3, UnitQuaternion, Vector3};
 use rand::Rng;
 use rand::seq::IndexedRandom;
 use rayon::prelude::*;
@@ -31,19 +31,30 @@ use crate::camera::Intrinsics;
 const NEAR: f64 = 0.1;
 /// Largest splat side in pixels: a surface magnified more than this leaves holes rather than
 /// smears.
-const MAX_SPLAT: f64 = 4.0;
+const MAX_SPLAT: f32 = 4.0;
 /// Neighbouring depths that differ by more than this fraction lie on different surfaces.
 const SAME_SURFACE: f32 = 0.05;
+/// A camera counts as behind a seen surface beyond this share of the surface's depth plus
+/// [`FREE_SPACE_MARGIN`] metres (depth noise).
+const FREE_SPACE_SLACK: f64 = 0.02;
+const FREE_SPACE_MARGIN: f64 = 0.05;
+/// Share of the cameras' x-axis scatter above which a direction counts as one the x axes
+/// span (a level direction) when finding up.
+const LEVEL_SPAN: f64 = 0.02;
 /// Up and down reach of a virtual camera, as a share of its horizontal reach.
 const VERTICAL_REACH: f64 = 0.1;
 /// Largest roll of a virtual camera about its optical axis (radians).
 const MAX_ROLL: f64 = 0.1;
-/// A splat's pixel takes the depth of the point's tangent plane unless that lies further than
-/// this fraction from the point's own depth (a surface seen almost edge-on).
+/// A splat's pixel takes the depth of the point's tangent plane; where that lies further than
+/// this fraction from the point's own depth (a surface seen almost edge-on), the pixel is left
+/// undrawn.
 const MAX_PLANE_DEVIATION: f32 = 0.1;
-/// Passes of hole filling: holes up to this many pixels wide get their neighbours' colour.
+/// Passes of hole filling, each one pixel in from every side: holes up to twice this many
+/// pixels wide get their neighbours' colour.
 const FILL_PASSES: usize = 3;
-/// Spacing in pixels of the coarse grid of points that stands for what a frame sees.
+/// Spacing in pixels of the coarse grid of points that stands for what a frame sees. Coarser
+/// than the view's cells, and blind to occlusion: the greedy cover it drives over-counts
+/// nothing but may pick a frame more than needed.
 const OUTLINE_STRIDE: usize = 12;
 /// When choosing the source frames of a view, a frame one metre closer to the virtual camera
 /// is worth this many more newly covered grid cells.
@@ -51,7 +62,7 @@ const CELLS_PER_METRE: f64 = 2.0;
 
 /// How far virtual cameras stray from the training frames, and how views are made.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct NovelViewRanges {
+pub struct NovelViewConfig {
     /// Largest horizontal distance (metres) of a virtual camera from the training camera it
     /// is drawn about; up or down, a tenth of it. It looks at a surface point that some
     /// training frame saw.
@@ -62,11 +73,11 @@ pub struct NovelViewRanges {
     pub min_coverage: f64,
 }
 
-impl Default for NovelViewRanges {
+impl Default for NovelViewConfig {
     /// An offset of 4 m puts virtual cameras a median 1.5 m from the nearest training camera
     /// in the measured room, as far as its test path is (docs/network.md, "Novel views").
     fn default() -> Self {
-        NovelViewRanges { offset: 4.0, sources: 8, min_coverage: 0.6 }
+        NovelViewConfig { offset: 4.0, sources: 8, min_coverage: 0.6 }
     }
 }
 
@@ -76,6 +87,7 @@ struct SourceFrame {
     pose: Isometry3<f64>,
     intrinsics: Intrinsics,
     width: usize,
+    height: usize,
     /// Metres along the optical axis, NaN where unknown; row-major.
     depth: Vec<f32>,
     /// Interleaved RGB, row-major.
@@ -89,26 +101,31 @@ pub struct NovelViews {
     frames: Vec<SourceFrame>,
     width: usize,
     height: usize,
-    ranges: NovelViewRanges,
+    config: NovelViewConfig,
     photometric: AugmentationRanges,
-    /// The world's up direction: the mean of the training cameras' up axes (hand-held
-    /// cameras are held roughly upright).
+    /// The world's up direction, from the training cameras (see [`upright`]).
     up: Vector3<f64>,
 }
 
 impl NovelViews {
     /// Loads at most `max_frames` of `frames` (evenly spread) at `width` x `height`, the
-    /// network's input size. `photometric` gives the colour jitter of the rendered views
-    /// (its geometric ranges are not used).
+    /// network's input size. `photometric` gives the brightness and contrast jitter of the
+    /// rendered views.
     pub fn load(
         frames: &[Frame],
         (width, height): (usize, usize),
         max_frames: usize,
-        ranges: NovelViewRanges,
+        config: NovelViewConfig,
         photometric: AugmentationRanges,
     ) -> Result<NovelViews, Error> {
         if frames.is_empty() || max_frames == 0 {
             return Err(Error::InvalidInput("novel views need at least one training frame".into()));
+        }
+        if !(config.offset.is_finite() && config.offset >= 0.0) {
+            return Err(Error::InvalidInput(format!(
+                "the novel views' offset must be a distance in metres, not {}",
+                config.offset
+            )));
         }
         let count = frames.len().min(max_frames);
         let stride = frames.len() as f64 / count as f64;
@@ -117,14 +134,14 @@ impl NovelViews {
             .map(|i| SourceFrame::load(&frames[(i as f64 * stride) as usize], width, height))
             .collect::<Result<Vec<_>, _>>()?;
         let up = upright(&frames);
-        Ok(NovelViews { frames, width, height, ranges, photometric, up })
+        Ok(NovelViews { frames, width, height, config, photometric, up })
     }
 
-    /// A view from a virtual camera near a random training frame, with colour jitter;
-    /// `None` when the drawn camera is refused (see the module docs).
+    /// A view from a virtual camera near a random training frame, with brightness and
+    /// contrast jitter; `None` when the drawn camera is refused (see the module docs).
     pub fn random(&self, rng: &mut impl Rng) -> Option<TrainingSample> {
         let anchor = &self.frames[rng.random_range(0..self.frames.len())];
-        let (reach, up) = (self.ranges.offset, self.up);
+        let (reach, up) = (self.config.offset, self.up);
         // A point in the horizontal disc of radius `reach` about the anchor camera, a little
         // up or down.
         let across = up
@@ -138,26 +155,24 @@ impl NovelViews {
             + symmetric(rng, reach * VERTICAL_REACH) * up;
         // Looking at a surface point some training frame saw, upright like a hand-held camera.
         let target = self.frames[rng.random_range(0..self.frames.len())].outline.choose(rng)?;
-        let forward = (target.coords - centre).try_normalize(1e-6)?;
-        let right = (-up).cross(&forward).try_normalize(1e-6)?;
-        let down = forward.cross(&right);
-        let rotation =
-            Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[right, down, forward]));
+        let forward = target.coords - centre;
+        // Straight up or down has no upright orientation.
+        up.cross(&forward).try_normalize(1e-6)?;
         let roll = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), symmetric(rng, MAX_ROLL));
         let pose = Isometry3::from_parts(
             Translation3::from(centre),
-            UnitQuaternion::from_rotation_matrix(&rotation) * roll,
+            UnitQuaternion::face_towards(&forward, &-up) * roll,
         );
         let mut sample = self.render(&pose, &anchor.intrinsics)?;
-        let jitter = Augmentation::random(rng, &self.photometric, self.width, self.height);
-        jitter.apply_photometric(&mut sample.image.data);
+        Augmentation::random_photometric(rng, &self.photometric)
+            .apply_photometric(&mut sample.image.data);
         Some(sample)
     }
 
     /// The view of a camera at `pose` (camera-to-world) with `intrinsics` at the views' size,
-    /// splatted from the training frames that together see most of it; `None` when the camera stands behind
-    /// a surface a training frame saw, or fewer than `min_coverage` of its cells show known
-    /// surface.
+    /// splatted from the training frames that together see most of it; `None` when the camera
+    /// stands behind a surface a training frame saw, or fewer than `min_coverage` of its cells
+    /// show known surface.
     pub fn render(&self, pose: &Isometry3<f64>, intrinsics: &Intrinsics) -> Option<TrainingSample> {
         let centre = Point3::from(pose.translation.vector);
         if !self.frames.iter().all(|f| f.sees_free(&centre)) {
@@ -172,7 +187,7 @@ impl NovelViews {
         }
         let coords = ground_truth(&depth, (width, height), intrinsics, pose);
         let covered = coords.valid.iter().filter(|&&v| v).count();
-        if (covered as f64) < self.ranges.min_coverage * coords.valid.len() as f64 {
+        if (covered as f64) < self.config.min_coverage * coords.valid.len() as f64 {
             return None;
         }
         let data = fill_holes(&depth, &rgb, (width, height));
@@ -213,7 +228,7 @@ impl NovelViews {
             .collect();
         let mut covered = vec![false; cols * rows];
         let mut chosen = Vec::new();
-        while chosen.len() < self.ranges.sources {
+        while chosen.len() < self.config.sources {
             let best = candidates
                 .iter()
                 .filter(|(i, _, _)| !chosen.contains(i))
@@ -221,8 +236,9 @@ impl NovelViews {
                     let gain = cells.iter().filter(|&&c| !covered[c]).count();
                     (gain, gain as f64 - CELLS_PER_METRE * distance, *i, cells)
                 })
+                .filter(|(gain, ..)| *gain > 0)
                 .max_by(|a, b| a.1.total_cmp(&b.1));
-            let Some((_, _, index, cells)) = best.filter(|b| b.0 > 0) else { break };
+            let Some((_, _, index, cells)) = best else { break };
             cells.iter().for_each(|&c| covered[c] = true);
             chosen.push(index);
         }
@@ -258,8 +274,15 @@ impl SourceFrame {
             (frame.width, frame.height),
             (width as u32, height as u32),
         );
-        let mut source =
-            SourceFrame { pose: frame.pose, intrinsics, width, depth, rgb, outline: Vec::new() };
+        let mut source = SourceFrame {
+            pose: frame.pose,
+            intrinsics,
+            width,
+            height,
+            depth,
+            rgb,
+            outline: Vec::new(),
+        };
         source.outline = source.coarse_points();
         Ok(source)
     }
@@ -267,7 +290,7 @@ impl SourceFrame {
     /// World points of the pixels with a reading on a grid of [`OUTLINE_STRIDE`].
     fn coarse_points(&self) -> Vec<Point3<f64>> {
         let offset = OUTLINE_STRIDE / 2;
-        let rows = (offset..self.height()).step_by(OUTLINE_STRIDE);
+        let rows = (offset..self.height).step_by(OUTLINE_STRIDE);
         rows.flat_map(|y| (offset..self.width).step_by(OUTLINE_STRIDE).map(move |x| (x, y)))
             .filter_map(|(x, y)| self.point(x, y))
             .map(|p| self.pose * Point3::from(p.cast::<f64>()))
@@ -280,16 +303,11 @@ impl SourceFrame {
         let local = self.pose.inverse_transform_point(point);
         let Some(pixel) = self.intrinsics.project(&local) else { return true };
         let (x, y) = (pixel.x.round() as i64, pixel.y.round() as i64);
-        if local.z <= NEAR || x < 0 || y < 0 || x >= self.width as i64 || y >= self.height() as i64
-        {
+        if local.z <= NEAR || x < 0 || y < 0 || x >= self.width as i64 || y >= self.height as i64 {
             return true;
         }
         let d = self.depth[y as usize * self.width + x as usize];
-        !(d.is_finite() && local.z > d as f64 * 1.02 + 0.05)
-    }
-
-    fn height(&self) -> usize {
-        self.depth.len() / self.width
+        !(d.is_finite() && local.z > d as f64 * (1.0 + FREE_SPACE_SLACK) + FREE_SPACE_MARGIN)
     }
 
     /// The camera-frame point of pixel (x, y), `None` without a reading.
@@ -313,7 +331,7 @@ impl SourceFrame {
                 (false, true) => (x, y + 1),
                 (false, false) => (x, y.checked_sub(1)?),
             };
-            if nx >= self.width || ny >= self.height() {
+            if nx >= self.width || ny >= self.height {
                 return None;
             }
             let q = self.point(nx, ny)?;
@@ -339,7 +357,7 @@ impl SourceFrame {
         let k = intrinsics;
         let (fx, fy, cx, cy) = (k.fx as f32, k.fy as f32, k.cx as f32, k.cy as f32);
         let magnification = (k.fx / self.intrinsics.fx) as f32;
-        for y in 0..self.height() {
+        for y in 0..self.height {
             for x in 0..self.width {
                 let Some(p) = self.point(x, y) else { continue };
                 let (Some(tx), Some(ty)) =
@@ -359,7 +377,7 @@ impl SourceFrame {
                 let normal = to_view.rotation * normal;
                 let along = normal.dot(&q.coords);
                 let (u, v) = (fx * q.x / q.z + cx, fy * q.y / q.z + cy);
-                let side = (magnification * p.z / q.z).round().clamp(1.0, MAX_SPLAT as f32);
+                let side = (magnification * p.z / q.z).round().clamp(1.0, MAX_SPLAT);
                 let half = (side - 1.0) / 2.0;
                 let (x0, y0) = ((u - half).round() as i64, (v - half).round() as i64);
                 let side = side as i64;
@@ -385,11 +403,29 @@ impl SourceFrame {
     }
 }
 
-/// The mean of the cameras' up axes (-y: image rows run down), normalised; +z where they
-/// cancel out.
+/// The world's up direction as the cameras show it. Hand-held cameras pitch up and down but
+/// keep their image rows level, so up is the direction at right angles to every camera's x
+/// axis: the mean of their up axes (-y) less its parts along the directions the x axes
+/// span (eigenvectors of the x axes' scatter with a sizeable share of it). +z where nothing
+/// is left.
 fn upright(frames: &[SourceFrame]) -> Vector3<f64> {
-    let sum: Vector3<f64> = frames.iter().map(|f| -(f.pose.rotation * Vector3::y())).sum();
-    sum.try_normalize(1e-6).unwrap_or_else(Vector3::z)
+    let mean: Vector3<f64> = frames.iter().map(|f| -(f.pose.rotation * Vector3::y())).sum();
+    let scatter: Matrix3<f64> = frames
+        .iter()
+        .map(|f| {
+            let right = f.pose.rotation * Vector3::x();
+            right * right.transpose()
+        })
+        .sum();
+    let eigen = scatter.symmetric_eigen();
+    let mut up = mean;
+    for (k, &value) in eigen.eigenvalues.iter().enumerate() {
+        if value > LEVEL_SPAN * frames.len() as f64 {
+            let direction = eigen.eigenvectors.column(k);
+            up -= direction * direction.dot(&up);
+        }
+    }
+    up.try_normalize(1e-6).unwrap_or_else(Vector3::z)
 }
 
 /// Ground truth of a rendered view: each cell centre unprojected at the depth drawn there,
@@ -415,8 +451,8 @@ fn ground_truth(
     grid
 }
 
-/// The network image of a view: drawn pixels as they are, holes up to [`FILL_PASSES`]
-/// pixels wide in their neighbours' mean colour, larger holes mid-grey (0).
+/// The network image of a view: drawn pixels as they are, holes up to 2 x [`FILL_PASSES`]
+/// pixels wide in their neighbours' mean colour, the middle of larger holes mid-grey (0).
 fn fill_holes(depth: &[f32], rgb: &[[u8; 3]], (width, height): (usize, usize)) -> Vec<f32> {
     let mut colour: Vec<Option<[f32; 3]>> =
         depth.iter().zip(rgb).map(|(d, c)| d.is_finite().then(|| c.map(|v| v as f32))).collect();
@@ -480,6 +516,7 @@ mod tests {
             pose: scene.pose(0, index),
             intrinsics: scene.camera.intrinsics,
             width: rendering.width,
+            height: rendering.height,
             depth: rendering.depth,
             rgb: rendering.rgb,
             outline: Vec::new(),
@@ -489,13 +526,15 @@ mod tests {
     }
 
     fn views(scene: &SyntheticScene, indices: impl Iterator<Item = usize>) -> NovelViews {
+        let frames: Vec<_> = indices.map(|i| source(scene, i)).collect();
+        let up = upright(&frames);
         NovelViews {
-            frames: indices.map(|i| source(scene, i)).collect(),
+            frames,
             width: SIZE.0,
             height: SIZE.1,
-            ranges: NovelViewRanges::default(),
+            config: NovelViewConfig::default(),
             photometric: AugmentationRanges::default(),
-            up: Vector3::z(),
+            up,
         }
     }
 
@@ -569,6 +608,17 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         let samples: Vec<_> = (0..40).filter_map(|_| novel.random(&mut rng)).collect();
         assert!(samples.len() >= 5, "only {} of 40 virtual cameras kept", samples.len());
+        // The synthetic rooms' up is +z, found within the paths' slow roll (at most 0.15 rad);
+        // the cameras are held upright: the image's x axis level within the roll, its y axis
+        // pointing down rather than up.
+        assert!(novel.up.z > 0.15f64.cos(), "up {:?}", novel.up);
+        for sample in &samples {
+            let (right, down) =
+                (sample.pose.rotation * Vector3::x(), sample.pose.rotation * Vector3::y());
+            assert!(
+                right.dot(&novel.up).abs() <= MAX_ROLL.sin() + 1e-9 && down.dot(&novel.up) < 0.0
+            );
+        }
         for sample in &samples {
             let k = &sample.image.intrinsics;
             for (i, c) in sample.coords.coords.iter().enumerate() {

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressStyle};
-use ofvl_model::dataset::NovelViewRanges;
+use ofvl_model::dataset::NovelViewConfig;
 use ofvl_model::net::SceneInit;
 use ofvl_model::net::finetune::{BufferConfig, FinetuneEvent};
 use ofvl_model::new_scene::{NewSceneOptions, learn_scene};
@@ -72,7 +72,7 @@ pub struct AddSceneArgs {
     #[arg(long, default_value_t = 0.0)]
     novel_views: f64,
     /// Largest horizontal distance of a novel view's camera from a training camera (metres).
-    #[arg(long, default_value_t = NovelViewRanges::default().offset)]
+    #[arg(long, default_value_t = NovelViewConfig::default().offset)]
     novel_view_offset: f64,
 }
 
@@ -103,9 +103,9 @@ pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
             adapt_bn_batches: args.adapt_bn_batches,
         }),
         novel_view_share: args.novel_views,
-        novel_view_ranges: NovelViewRanges {
+        novel_view_config: NovelViewConfig {
             offset: args.novel_view_offset,
-            ..NovelViewRanges::default()
+            ..NovelViewConfig::default()
         },
     };
     let bar = ProgressBar::new(args.steps as u64);
