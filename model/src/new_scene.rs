@@ -90,12 +90,7 @@ pub fn learn_scene(
     if net.scenes().iter().any(|s| s == name) {
         return Err(Error::InvalidInput(format!("the model already has a scene {name:?}")));
     }
-    if !(0.0..=1.0).contains(&options.novel_view_share) {
-        return Err(Error::InvalidInput(format!(
-            "the share of novel views must lie in [0, 1], not {}",
-            options.novel_view_share
-        )));
-    }
+    MixedSource::check_share(options.novel_view_share)?;
     let device = Device::Cpu;
     let frames = Dataset::open(dataset, Split::Train)?.frames;
     let every = options.holdout_every.max(2);

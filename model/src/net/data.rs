@@ -129,12 +129,19 @@ pub struct MixedSource {
 impl MixedSource {
     /// `share` of the samples (in [0, 1]) are novel views.
     pub fn new(frames: FrameSource, novel: NovelViews, share: f64) -> Result<Self, Error> {
+        Self::check_share(share)?;
+        Ok(MixedSource { frames, novel, share })
+    }
+
+    /// Refuses a share of novel views outside [0, 1] (NaN included); callers that load the
+    /// views first check before loading.
+    pub fn check_share(share: f64) -> Result<(), Error> {
         if !(0.0..=1.0).contains(&share) {
             return Err(Error::InvalidInput(format!(
                 "the share of novel views must lie in [0, 1], not {share}"
             )));
         }
-        Ok(MixedSource { frames, novel, share })
+        Ok(())
     }
 }
 
