@@ -313,12 +313,8 @@ impl SourceFrame {
     /// The camera-frame point of pixel (x, y), `None` without a reading.
     fn point(&self, x: usize, y: usize) -> Option<Vector3<f32>> {
         let d = self.depth[y * self.width + x];
-        if !d.is_finite() {
-            return None;
-        }
-        let k = &self.intrinsics;
-        let (dx, dy) = ((x as f64 - k.cx) / k.fx, (y as f64 - k.cy) / k.fy);
-        Some(Vector3::new(dx as f32 * d, dy as f32 * d, d))
+        d.is_finite()
+            .then(|| self.intrinsics.unproject(x as f64, y as f64, d as f64).coords.cast::<f32>())
     }
 
     /// The step to a neighbour on the same surface along one image axis: forward if that

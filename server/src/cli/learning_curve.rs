@@ -49,6 +49,10 @@ pub fn write(text: &str, dir: &Path) -> anyhow::Result<()> {
     write("learning-curve.svg", plot(&rows))
 }
 
+/// The first line of a learning-curve CSV, as `ofvl train-base` writes it.
+pub const HEADER: &str =
+    "step,train_seconds,lr,train_cell_error_m,test_cell_error_m,test_5cm5deg,shared_layers";
+
 /// Rows recorded since the one with the lowest test cell error in the CSV `text` (0 when the
 /// last row is the best; a tie is no improvement): how long training has stopped improving.
 pub fn checkpoints_since_best(text: &str) -> anyhow::Result<usize> {
@@ -207,10 +211,7 @@ mod tests {
     #[test]
     fn patience_counts_checkpoints_since_the_best_test_error() {
         let curve = |errors: &[f64]| {
-            let mut text = String::from(
-                "step,train_seconds,lr,train_cell_error_m,test_cell_error_m,test_5cm5deg,\
-                 shared_layers\n",
-            );
+            let mut text = format!("{HEADER}\n");
             for (i, e) in errors.iter().enumerate() {
                 text.push_str(&format!(
                     "{},{},1e-3,1.0,{e},0.0,1.0\n",

@@ -233,9 +233,6 @@ struct LearningCurve {
 }
 
 impl LearningCurve {
-    const HEADER: &str =
-        "step,train_seconds,lr,train_cell_error_m,test_cell_error_m,test_5cm5deg,shared_layers";
-
     fn open(dir: &ModelDir, scenes: &[(String, PathBuf)], frames: usize) -> anyhow::Result<Self> {
         let path = dir.root.join("learning-curve.csv");
         let earlier_seconds = std::fs::read_to_string(&path)
@@ -284,7 +281,8 @@ impl LearningCurve {
             net.shared_fraction()?
         );
         let new_file = !self.path.exists();
-        let mut text = if new_file { format!("{}\n", Self::HEADER) } else { String::new() };
+        let mut text =
+            if new_file { format!("{}\n", super::learning_curve::HEADER) } else { String::new() };
         text.push_str(&row);
         text.push('\n');
         use std::io::Write;
