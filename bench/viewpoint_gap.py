@@ -129,6 +129,13 @@ def main():
         f"{100 * np.median(covered):.0f} % of a frame's points; frames with at least 80 %: "
         f"{100 * (covered >= 0.8).mean():.0f} %"
     )
+    print(
+        "- frames whose surface was mostly never seen in training: "
+        + ", ".join(
+            f"{100 * (covered < share).mean():.0f} % under {100 * share:.0f} % seen"
+            for share in (0.2, 0.5)
+        )
+    )
     if not args.evaluation:
         return
 

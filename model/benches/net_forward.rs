@@ -80,8 +80,8 @@ fn main() -> Result<(), ofvl_model::Error> {
         );
         let net = MultiSceneNet::new(config.clone(), &["a"], 1, &d)?;
         let shared = export::shared_blob(&net)?;
-        let scene32 = export::scene_blob(&net, 0, DType::F32)?;
-        let scene16 = export::scene_blob(&net, 0, DType::F16)?;
+        let scene32 = export::scene_blob(&net, 0, DType::F32, None)?;
+        let scene16 = export::scene_blob(&net, 0, DType::F16, None)?;
         println!(
             "  blobs at random scores ({:.0} % shared): shared {} B, scene f32 {} B, scene f16 {} B",
             net.shared_fraction()? * 100.0,

@@ -1,5 +1,7 @@
 //! From a query image to a camera pose: resize for the network, predict a scene coordinate
-//! and an uncertainty per cell, solve RANSAC-PnP on those correspondences. Also the
+//! and an uncertainty per cell, solve RANSAC-PnP on those correspondences, and, for a scene
+//! with a photometric map, align the image to the map from the solver's pose: the aligned
+//! pose is reported when the map's brightness agrees with the image there. Also the
 //! evaluation of a scene's test split, which runs exactly this path per frame.
 
 use std::time::Instant;
@@ -14,8 +16,10 @@ use crate::dataset::{Augmentation, Frame, STRIDE, network_image};
 use crate::net::InferenceNet;
 use crate::pose::metrics::{PoseError, Summary, Threshold, median, pose_error, summarize};
 use crate::pose::{
-    Correspondences, NotLocalizedReason, PoseEstimate, RansacOptions, Verdict, solve_pose,
+    CameraPose, Correspondences, NotLocalizedReason, PoseEstimate, RansacOptions, Verdict,
+    WorldToCamera, solve_pose,
 };
+use crate::scene_map::{AlignmentOptions, GrayImage, SceneMap, align};
 
 /// How a frame is localized from the network's output. The RANSAC defaults suit a dense grid
 /// of network predictions: a higher inlier ratio than for generic correspondence sets, and a
@@ -26,6 +30,16 @@ pub struct LocalizeOptions {
     pub ransac: RansacOptions,
     /// Largest median predicted sigma (metres) of the inliers for a pose to be trusted.
     pub max_inlier_sigma_m: f64,
+    /// Alignment against the scene's map, for scenes that have one.
+    pub alignment: AlignmentOptions,
+    /// With a map, the verdict: the smallest correlation of map and image at the aligned
+    /// pose ([`crate::scene_map::Alignment::correlation`]) for it to be reported (the
+    /// solver's own checks are then not used: the map's evidence is stronger than the
+    /// network's uncertainty).
+    pub min_correlation: f64,
+    /// With a map, the farthest the alignment may move the camera from the solver's pose
+    /// (metres) and still be trusted.
+    pub max_alignment_shift_m: f64,
 }
 
 impl Default for LocalizeOptions {
@@ -33,8 +47,30 @@ impl Default for LocalizeOptions {
         LocalizeOptions {
             ransac: RansacOptions { min_inlier_ratio: 0.2, ..RansacOptions::default() },
             max_inlier_sigma_m: 0.15,
+            alignment: AlignmentOptions::default(),
+            min_correlation: 0.25,
+            max_alignment_shift_m: 1.0,
         }
     }
+}
+
+/// What localizing in one scene needs: its network and, if it has one, its map.
+#[derive(Clone, Copy)]
+pub struct SceneModel<'a> {
+    pub net: &'a InferenceNet,
+    pub map: Option<&'a SceneMap>,
+}
+
+/// How the image agreed with the scene's map after alignment.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct AlignmentCheck {
+    /// See [`crate::scene_map::Alignment::correlation`].
+    pub correlation: f64,
+    /// Map points visible at the aligned pose.
+    pub points: usize,
+    /// How far the alignment moved the camera from the solver's pose (metres, degrees).
+    pub shift_m: f64,
+    pub turn_deg: f64,
 }
 
 /// Where the time of one localization went, in milliseconds.
@@ -49,6 +85,8 @@ pub struct Timings {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Localization {
     pub estimate: PoseEstimate,
+    /// Present when the scene has a map and the solver found a hypothesis.
+    pub alignment: Option<AlignmentCheck>,
     pub timings_ms: Timings,
 }
 
@@ -70,10 +108,13 @@ pub struct PoseReport {
     pub inlier_ratio: f64,
     pub correspondences: usize,
     pub reprojection_error_px: Option<crate::pose::ErrorStats>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub alignment: Option<AlignmentCheck>,
 }
 
-impl From<&PoseEstimate> for PoseReport {
-    fn from(estimate: &PoseEstimate) -> Self {
+impl From<&Localization> for PoseReport {
+    fn from(localization: &Localization) -> Self {
+        let estimate = &localization.estimate;
         let pose = estimate.pose;
         let reason = match &estimate.verdict {
             Verdict::Localized => None,
@@ -97,6 +138,7 @@ impl From<&PoseEstimate> for PoseReport {
             inlier_ratio: estimate.inlier_ratio,
             correspondences: estimate.correspondences,
             reprojection_error_px: estimate.reprojection_error_px,
+            alignment: localization.alignment,
         }
     }
 }
@@ -195,21 +237,72 @@ pub fn solve(
     Ok(estimate)
 }
 
+/// Aligns the image to the map from the solver's best hypothesis and replaces the verdict
+/// by the map's: the aligned pose when brightness agrees, else not localized.
+pub fn check_with_map(
+    estimate: &mut PoseEstimate,
+    map: &SceneMap,
+    rgb: &RgbImage,
+    intrinsics: &Intrinsics,
+    options: &LocalizeOptions,
+) -> Option<AlignmentCheck> {
+    let start = estimate.candidate?;
+    estimate.pose = None;
+    let image = GrayImage::from_rgb(rgb);
+    let Some(aligned) = align(map, &image, intrinsics, &start, &options.alignment) else {
+        estimate.verdict = Verdict::NotLocalized {
+            reason: NotLocalizedReason::MapNotVisible { required: options.alignment.min_points },
+        };
+        return None;
+    };
+    let centre = |p: &WorldToCamera| -(p.rotation.transpose() * p.translation);
+    let turn = (aligned.pose.rotation * start.rotation.transpose()).trace();
+    let check = AlignmentCheck {
+        correlation: aligned.correlation,
+
+        points: aligned.points,
+        shift_m: (centre(&aligned.pose) - centre(&start)).norm(),
+        turn_deg: ((turn - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees(),
+    };
+    estimate.verdict = if check.correlation < options.min_correlation {
+        Verdict::NotLocalized {
+            reason: NotLocalizedReason::ImageMismatch {
+                correlation: check.correlation,
+                required: options.min_correlation,
+            },
+        }
+    } else if check.shift_m > options.max_alignment_shift_m {
+        Verdict::NotLocalized {
+            reason: NotLocalizedReason::AlignmentDrift {
+                shift_m: check.shift_m,
+                limit_m: options.max_alignment_shift_m,
+            },
+        }
+    } else {
+        estimate.pose = Some(CameraPose::from_world_to_camera(&aligned.pose));
+        Verdict::Localized
+    };
+    Some(check)
+}
+
 /// Localizes one image taken with `intrinsics` (of the image as given, any size).
 pub fn localize(
-    net: &InferenceNet,
+    scene: SceneModel<'_>,
     rgb: &RgbImage,
     intrinsics: &Intrinsics,
     options: &LocalizeOptions,
 ) -> Result<Localization, Error> {
     let start = Instant::now();
-    let prediction = predict(net, rgb, intrinsics)?;
+    let prediction = predict(scene.net, rgb, intrinsics)?;
     let predicted = Instant::now();
-    let estimate = solve(&prediction, options)?;
+    let mut estimate = solve(&prediction, options)?;
+    let alignment =
+        scene.map.and_then(|map| check_with_map(&mut estimate, map, rgb, intrinsics, options));
     let done = Instant::now();
     let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
     Ok(Localization {
         estimate,
+        alignment,
         timings_ms: Timings {
             network: ms(start, predicted),
             solver: ms(predicted, done),
@@ -228,6 +321,9 @@ pub struct FrameResult {
     /// Median distance of the predicted scene coordinates from the ground truth over the
     /// frame's valid cells (metres); `None` without depth.
     pub median_cell_error_m: Option<f64>,
+    /// The map's check, for scenes with a map (absent in files written before maps).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alignment: Option<AlignmentCheck>,
     pub time_ms: f64,
 }
 
@@ -240,7 +336,7 @@ pub struct Evaluation {
 /// Localizes every frame and compares with its ground-truth pose. `on_frame` is called after
 /// each frame (progress reporting).
 pub fn evaluate(
-    net: &InferenceNet,
+    scene: &SceneModel<'_>,
     frames: &[Frame],
     options: &LocalizeOptions,
     extra_thresholds: &[Threshold],
@@ -250,14 +346,18 @@ pub fn evaluate(
     for (index, frame) in frames.iter().enumerate() {
         let started = Instant::now();
         let rgb = frame.load_color()?;
-        let prediction = predict(net, &rgb, &frame.intrinsics)?;
-        let estimate = solve(&prediction, options)?;
+        let prediction = predict(scene.net, &rgb, &frame.intrinsics)?;
+        let mut estimate = solve(&prediction, options)?;
+        let alignment = scene
+            .map
+            .and_then(|map| check_with_map(&mut estimate, map, &rgb, &frame.intrinsics, options));
         let time_ms = started.elapsed().as_secs_f64() * 1e3;
         let result = FrameResult {
             frame: frame.color_path.display().to_string(),
             error: estimate.pose.as_ref().map(|p| pose_error(&p.isometry(), &frame.pose)),
             inliers: estimate.inliers,
-            median_cell_error_m: cell_error(net, frame, &prediction)?,
+            median_cell_error_m: cell_error(scene.net, frame, &prediction)?,
+            alignment,
             time_ms,
         };
         on_frame(index, &result);

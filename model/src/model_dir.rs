@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 use crate::Error;
 use crate::localize::Evaluation;
 use crate::net::{MultiSceneNet, export};
+use crate::scene_map::SceneMap;
 
 pub const MANIFEST_FILE: &str = "model.json";
 
@@ -108,26 +109,35 @@ impl ModelDir {
         Ok((net, manifest))
     }
 
+    /// The photometric map stored in a scene's blob, if it has one.
+    pub fn scene_map(&self, name: &str) -> Result<Option<SceneMap>, Error> {
+        let path = self.scene_path(name);
+        let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+        SceneMap::from_blob(&bytes, &path)
+    }
+
     /// Writes the shared blob and every scene's blob of `net`, then the manifest last, so a
     /// reader never sees a manifest naming blobs that are not there yet.
     pub fn save(&self, net: &MultiSceneNet, manifest: &Manifest) -> Result<(), Error> {
         export::write_atomic(&self.shared_path(), &export::shared_blob(net)?)?;
         for (index, name) in net.scenes().iter().enumerate() {
-            let blob = export::scene_blob(net, index, candle_core::DType::F32)?;
+            let blob = export::scene_blob(net, index, candle_core::DType::F32, None)?;
             export::write_atomic(&self.scene_path(name), &blob)?;
         }
         self.write_manifest(manifest)
     }
 
-    /// Writes one scene's blob and records it in the manifest; other files stay untouched.
+    /// Writes one scene's blob (with its map, if any) and records it in the manifest; other
+    /// files stay untouched.
     pub fn save_scene(
         &self,
         net: &MultiSceneNet,
         scene: usize,
+        map: Option<&SceneMap>,
         dataset: &Path,
     ) -> Result<(), Error> {
         let name = &net.scenes()[scene];
-        let blob = export::scene_blob(net, scene, candle_core::DType::F32)?;
+        let blob = export::scene_blob(net, scene, candle_core::DType::F32, map)?;
         export::write_atomic(&self.scene_path(name), &blob)?;
         let mut manifest = self.read_manifest()?;
         manifest.scenes.retain(|s| &s.name != name);

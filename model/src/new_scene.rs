@@ -19,6 +19,7 @@ use crate::net::finetune::{
     BufferConfig, FinetuneConfig, FinetuneEvent, FinetuneReport, add_scene,
 };
 use crate::net::{MultiSceneNet, SampleSource, SceneInit};
+use crate::scene_map::{MapOptions, SceneMap};
 
 /// The most augmented views of one training frame in a feature buffer.
 const MAX_VIEWS_PER_FRAME: usize = 8;
@@ -49,6 +50,18 @@ pub struct NewSceneOptions {
     /// (see [`NovelViews`]); 0: augmented frames only.
     pub novel_view_share: f64,
     pub novel_view_config: NovelViewConfig,
+    /// Sample a photometric map from the training frames after training (stored in the
+    /// scene's blob; localization refines and checks poses against it); `None`: no map.
+    pub map: Option<MapOptions>,
+}
+
+/// A learned scene: the fine-tune's report and the scene's map.
+#[derive(Debug, Clone)]
+pub struct LearnedScene {
+    pub report: FinetuneReport,
+    pub map: Option<SceneMap>,
+    /// Time spent sampling the map (after training).
+    pub map_time: Duration,
 }
 
 impl Default for NewSceneOptions {
@@ -73,12 +86,13 @@ impl Default for NewSceneOptions {
             checkpoint_every: None,
             novel_view_share: 0.0,
             novel_view_config: NovelViewConfig::default(),
+            map: Some(MapOptions::default()),
         }
     }
 }
 
-/// Adds scene `name` to `net`, trained on the training split of `dataset`; returns the
-/// report of [`add_scene`]. The callback may stop training early (cancellation).
+/// Adds scene `name` to `net`, trained on the training split of `dataset`, then samples its
+/// map from all training frames. The callback may stop training early (cancellation).
 pub fn learn_scene(
     net: &mut MultiSceneNet,
     name: &str,
@@ -86,13 +100,14 @@ pub fn learn_scene(
     dataset: &Path,
     options: &NewSceneOptions,
     on_progress: impl FnMut(FinetuneEvent) -> ControlFlow<()>,
-) -> Result<FinetuneReport, Error> {
+) -> Result<LearnedScene, Error> {
     if net.scenes().iter().any(|s| s == name) {
         return Err(Error::InvalidInput(format!("the model already has a scene {name:?}")));
     }
     MixedSource::check_share(options.novel_view_share)?;
     let device = Device::Cpu;
     let frames = Dataset::open(dataset, Split::Train)?.frames;
+    let all_frames = frames.clone();
     let every = options.holdout_every.max(2);
     let (mut train, mut heldout) = (Vec::new(), Vec::new());
     for (i, frame) in frames.into_iter().enumerate() {
@@ -141,7 +156,11 @@ pub fn learn_scene(
         checkpoint_every: options.checkpoint_every,
         ..FinetuneConfig::default()
     };
-    add_scene(net, name, init, centre, source.as_mut(), &heldout, &config, on_progress)
+    let report =
+        add_scene(net, name, init, centre, source.as_mut(), &heldout, &config, on_progress)?;
+    let sampling = Instant::now();
+    let map = options.map.as_ref().map(|o| SceneMap::build(&all_frames, o)).transpose()?;
+    Ok(LearnedScene { report, map, map_time: sampling.elapsed() })
 }
 
 /// The test frames of a dataset, at most `max` of them evenly spread (all for `None`).
@@ -188,11 +207,13 @@ mod tests {
             }),
             ..NewSceneOptions::default()
         };
-        let report =
+        let learned =
             learn_scene(&mut net, "room", SceneInit::FromScene(0), &scene, &options, |_| {
                 ControlFlow::Continue(())
             })
             .unwrap();
+        let report = learned.report;
+        assert!(learned.map.is_some_and(|m| !m.is_empty()), "the default samples a map");
         assert_eq!(net.scenes(), ["base", "room"]);
         assert_eq!(report.steps, 30);
         assert!(report.best_heldout_error.is_some_and(f32::is_finite));

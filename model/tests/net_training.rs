@@ -121,7 +121,7 @@ fn checkpoint_resumes_exactly() {
 fn roundtrip(net: &MultiSceneNet) -> MultiSceneNet {
     let shared = shared_blob(net).unwrap();
     let scenes: Vec<Vec<u8>> =
-        (0..net.scenes().len()).map(|s| scene_blob(net, s, DType::F32).unwrap()).collect();
+        (0..net.scenes().len()).map(|s| scene_blob(net, s, DType::F32, None).unwrap()).collect();
     let list: Vec<(&str, &[u8], &Path)> = net
         .scenes()
         .iter()
@@ -142,8 +142,8 @@ fn export_then_load_is_bit_identical() {
         let x = Batch::stack(&views[1].0).unwrap().image;
         for scene in 0..2 {
             assert_eq!(
-                scene_blob(&net, scene, DType::F32).unwrap(),
-                scene_blob(&loaded, scene, DType::F32).unwrap()
+                scene_blob(&net, scene, DType::F32, None).unwrap(),
+                scene_blob(&loaded, scene, DType::F32, None).unwrap()
             );
             let a = net.forward(&x, scene, false).unwrap();
             let b = loaded.forward(&x, scene, false).unwrap();
@@ -171,8 +171,8 @@ fn export_then_load_is_bit_identical() {
 fn fp16_scene_blobs_hold_accuracy() {
     let (net, views) = trained(Sharing::ScoredConvSceneBn, 30);
     let shared = shared_blob(&net).unwrap();
-    let b16 = scene_blob(&net, 0, DType::F16).unwrap();
-    let b32 = scene_blob(&net, 0, DType::F32).unwrap();
+    let b16 = scene_blob(&net, 0, DType::F16, None).unwrap();
+    let b32 = scene_blob(&net, 0, DType::F32, None).unwrap();
     assert!(b16.len() * 10 < b32.len() * 7, "{} vs {}", b16.len(), b32.len());
     let loaded =
         load((&shared, Path::new("shared")), &[("a", &b16, Path::new("a16"))], &Device::Cpu)
@@ -204,7 +204,7 @@ fn expect_bad_file(r: Result<MultiSceneNet, Error>, needle: &str) {
 fn broken_blobs_are_refused() {
     let (net, _) = trained(Sharing::ScoredConvSceneBn, 2);
     let shared = shared_blob(&net).unwrap();
-    let scene = scene_blob(&net, 0, DType::F32).unwrap();
+    let scene = scene_blob(&net, 0, DType::F32, None).unwrap();
     let d = Device::Cpu;
     let tensors = |b: &[u8]| candle_core::safetensors::load_buffer(b, &d).unwrap();
     let write = |t: &std::collections::HashMap<String, Tensor>| {
@@ -278,7 +278,7 @@ fn adding_a_scene_changes_no_other_blob() {
     let mut scene = new_scene();
     let shared_before = shared_blob(&scene.base).unwrap();
     let scenes_before: Vec<Vec<u8>> =
-        (0..2).map(|s| scene_blob(&scene.base, s, DType::F32).unwrap()).collect();
+        (0..2).map(|s| scene_blob(&scene.base, s, DType::F32, None).unwrap()).collect();
     let config = FinetuneConfig {
         max_steps: 120,
         batch_size: 4,
@@ -303,7 +303,7 @@ fn adding_a_scene_changes_no_other_blob() {
     assert_eq!(shared_blob(&scene.base).unwrap(), shared_before);
     for (s, before) in scenes_before.iter().enumerate() {
         assert_eq!(
-            &scene_blob(&scene.base, s, DType::F32).unwrap(),
+            &scene_blob(&scene.base, s, DType::F32, None).unwrap(),
             before,
             "scene {s} blob changed"
         );
@@ -337,7 +337,7 @@ fn adding_a_scene_changes_no_other_blob() {
 fn buffered_features_train_the_head_alone() {
     let mut scene = new_scene();
     let shared_before = shared_blob(&scene.base).unwrap();
-    let scene_before = scene_blob(&scene.base, 1, DType::F32).unwrap();
+    let scene_before = scene_blob(&scene.base, 1, DType::F32, None).unwrap();
     let config = FinetuneConfig {
         max_steps: 400,
         eval_every: 50,
@@ -376,7 +376,7 @@ fn buffered_features_train_the_head_alone() {
         }
     }
     assert_eq!(shared_blob(&scene.base).unwrap(), shared_before);
-    assert_eq!(scene_blob(&scene.base, 1, DType::F32).unwrap(), scene_before);
+    assert_eq!(scene_blob(&scene.base, 1, DType::F32, None).unwrap(), scene_before);
     // With half the budget on the buffer, the second half trains the backbone on frames.
     let buffer = BufferConfig { share: 0.5, ..config.buffer.unwrap() };
     let two_phase =

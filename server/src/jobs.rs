@@ -22,10 +22,10 @@ use std::time::{Duration, Instant};
 
 use bytes::Bytes;
 use candle_core::{DType, Device};
-use ofvl_model::localize::{LocalizeOptions, evaluate};
-use ofvl_model::net::finetune::{BufferConfig, FinetuneEvent, FinetuneReport, ResumePoint};
+use ofvl_model::localize::{LocalizeOptions, SceneModel, evaluate};
+use ofvl_model::net::finetune::{BufferConfig, FinetuneEvent, ResumePoint};
 use ofvl_model::net::{InferenceNet, MultiSceneNet, SceneInit, export};
-use ofvl_model::new_scene::{NewSceneOptions, learn_scene, test_frames};
+use ofvl_model::new_scene::{LearnedScene, NewSceneOptions, learn_scene, test_frames};
 use ofvl_registry::{BaseModel, Job, NewScene, Registry};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
@@ -421,7 +421,7 @@ impl Run<'_> {
         let (steps_before, seconds_before) =
             self.resume.map_or((0, 0.0), |at| (at.steps, at.elapsed_s));
         let mut heldout_error = None;
-        let report =
+        let learned =
             learn_scene(&mut net, &request.name, init, &request.dataset, &options, |event| {
                 let elapsed = seconds_before + started.elapsed().as_secs_f64();
                 let p = match event {
@@ -435,7 +435,7 @@ impl Run<'_> {
                         return self.flow();
                     }
                     FinetuneEvent::Checkpoint { net, scene, at } => {
-                        match export::scene_blob(net, scene, DType::F32) {
+                        match export::scene_blob(net, scene, DType::F32, None) {
                             Ok(blob) => *lock(&self.link.checkpoint) = Some((blob, self.total(at))),
                             Err(e) => tracing::warn!(error = %e, "exporting a checkpoint failed"),
                         }
@@ -463,7 +463,7 @@ impl Run<'_> {
         if self.link.cancel.load(Ordering::Relaxed) {
             return Ok(Outcome::Cancelled);
         }
-        self.evaluate(&net, report)
+        self.evaluate(&net, learned)
     }
 
     fn flow(&self) -> ControlFlow<()> {
@@ -517,10 +517,12 @@ impl Run<'_> {
     }
 
     /// Exports the trained scene and evaluates it on the test split.
-    fn evaluate(&self, net: &MultiSceneNet, report: FinetuneReport) -> Result<Outcome, String> {
+    fn evaluate(&self, net: &MultiSceneNet, learned: LearnedScene) -> Result<Outcome, String> {
         let request = self.request;
         let origin = std::path::Path::new("<registry>");
-        let blob = export::scene_blob(net, report.scene, DType::F32).map_err(|e| e.to_string())?;
+        let LearnedScene { report, map, .. } = learned;
+        let blob = export::scene_blob(net, report.scene, DType::F32, map.as_ref())
+            .map_err(|e| e.to_string())?;
         let params = export::parameter_count(&blob, origin).map_err(|e| e.to_string())? as i64;
         let frames =
             test_frames(&request.dataset, request.eval_frames).map_err(|e| e.to_string())?;
@@ -528,7 +530,8 @@ impl Run<'_> {
             InferenceNet::new(net, report.scene, DType::F32).map_err(|e| e.to_string())?;
         let total = frames.len();
         let steps = self.resume.map_or(0, |at| at.steps) + report.steps;
-        let evaluation = evaluate(&inference, &frames, &LocalizeOptions::default(), &[], |i, _| {
+        let scene = SceneModel { net: &inference, map: map.as_ref() };
+        let evaluation = evaluate(&scene, &frames, &LocalizeOptions::default(), &[], |i, _| {
             *lock(&self.link.progress) = Some(json!({
                 "phase": "evaluating",
                 "step": steps,

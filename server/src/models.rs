@@ -11,18 +11,27 @@ use std::sync::{Arc, Mutex};
 
 use bytes::Bytes;
 use candle_core::{DType, Device};
+use ofvl_model::localize::SceneModel;
 use ofvl_model::net::{InferenceNet, export};
+use ofvl_model::scene_map::SceneMap;
 use ofvl_registry::{Registry, Scene};
 
 use crate::http::ApiError;
 
-/// A scene's network at one version.
+/// A scene's network and map at one version.
 pub struct LoadedScene {
     pub scene_id: String,
     pub name: String,
     pub version: i64,
     pub net: InferenceNet,
+    pub map: Option<SceneMap>,
     bytes: usize,
+}
+
+impl LoadedScene {
+    pub fn model(&self) -> SceneModel<'_> {
+        SceneModel { net: &self.net, map: self.map.as_ref() }
+    }
 }
 
 struct Lru {
@@ -63,14 +72,15 @@ impl ModelCache {
             self.registry.scene_blob(&scene.id, Some(scene.current_version)).await?;
         let shared = self.shared_blob(&scene.base_model_id).await?;
         let name = scene.name.clone();
-        let net = tokio::task::spawn_blocking(move || {
+        let (net, map) = tokio::task::spawn_blocking(move || {
             let origin = Path::new("<registry>");
             let net = export::load(
                 (&shared, Path::new("<shared blob>")),
                 &[(&name, &scene_bytes, origin)],
                 &Device::Cpu,
             )?;
-            InferenceNet::new(&net, 0, DType::F32)
+            let map = SceneMap::from_blob(&scene_bytes, origin)?;
+            Ok::<_, ofvl_model::Error>((InferenceNet::new(&net, 0, DType::F32)?, map))
         })
         .await
         .map_err(|e| ApiError::Internal(format!("model loading panicked: {e}")))?
@@ -81,6 +91,7 @@ impl ModelCache {
             version: version.version,
             bytes: version.bytes as usize,
             net,
+            map,
         });
         self.insert(loaded.clone());
         Ok(loaded)

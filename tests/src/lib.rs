@@ -7,7 +7,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use candle_core::Device;
-use ofvl_model::localize::{LocalizeOptions, evaluate};
+use ofvl_model::localize::{LocalizeOptions, SceneModel, evaluate};
 use ofvl_model::model_dir::{Manifest, ModelDir, SceneEntry};
 use ofvl_model::net::data::{FrameSource, mean_coordinate};
 use ofvl_model::net::{
@@ -74,8 +74,14 @@ pub fn tiny_base_model(scene: &Path, out: &Path) {
     dir.save(&trainer.net, &manifest).unwrap();
     let inference = InferenceNet::new(&trainer.net, 0, candle_core::DType::F32).unwrap();
     let frames = test_frames(scene, Some(4)).unwrap();
-    let evaluation =
-        evaluate(&inference, &frames, &LocalizeOptions::default(), &[], |_, _| {}).unwrap();
+    let evaluation = evaluate(
+        &SceneModel { net: &inference, map: None },
+        &frames,
+        &LocalizeOptions::default(),
+        &[],
+        |_, _| {},
+    )
+    .unwrap();
     dir.write_evaluation("base-room", &evaluation).unwrap();
 }
 

@@ -4,7 +4,8 @@
 //! Shared blob: the w of every scored layer some scene uses (s < lambda), the shared BN of
 //! EXP1/EXP2, every score, and the architecture as the one metadata key ([`META_KEY`],
 //! canonical JSON). Scene blob: the scene's w~ for layers with s >= lambda, BN parameters
-//! with running statistics, SE, head and centre; no metadata. Tensors are written in
+//! with running statistics, SE, head and centre, and the scene's photometric map
+//! (`map.*`, see [`crate::scene_map`]) when it has one; no metadata. Tensors are written in
 //! safetensors' canonical order, so the same tensors give the same bytes.
 //!
 //! The split keeps no w for layers with s >= lambda (no trained scene uses it): a new
@@ -23,6 +24,7 @@ use crate::Error;
 use crate::net::config::NetConfig;
 use crate::net::model::MultiSceneNet;
 use crate::net::params::{Key, Param, ParamStore, Role};
+use crate::scene_map::SceneMap;
 
 /// The one metadata key of a shared blob.
 pub const META_KEY: &str = "ofvl";
@@ -81,8 +83,14 @@ pub fn shared_blob(net: &MultiSceneNet) -> Result<Vec<u8>, Error> {
     serialize(&tensors, Some(json), Path::new("<shared blob>"))
 }
 
-/// A scene blob's bytes, its tensors stored as `dtype` (F32, or F16 to halve the size).
-pub fn scene_blob(net: &MultiSceneNet, scene: usize, dtype: DType) -> Result<Vec<u8>, Error> {
+/// A scene blob's bytes, its network tensors stored as `dtype` (F32, or F16 to halve the
+/// size), with the scene's photometric map when it has one.
+pub fn scene_blob(
+    net: &MultiSceneNet,
+    scene: usize,
+    dtype: DType,
+    map: Option<&SceneMap>,
+) -> Result<Vec<u8>, Error> {
     if !matches!(dtype, DType::F32 | DType::F16) {
         return Err(Error::InvalidInput(format!("scene blobs are f32 or f16, not {dtype:?}")));
     }
@@ -97,14 +105,23 @@ pub fn scene_blob(net: &MultiSceneNet, scene: usize, dtype: DType) -> Result<Vec
     if tensors.is_empty() {
         return Err(Error::InvalidInput(format!("the network has no scene {scene}")));
     }
+    if let Some(map) = map {
+        tensors.extend(map.tensors()?);
+    }
     serialize(&tensors, None, Path::new("<scene blob>"))
 }
 
-/// The number of parameters (tensor elements) a blob holds, read from its header alone.
+/// The number of network parameters (tensor elements, the map's aside) a blob holds, read
+/// from its header alone.
 pub fn parameter_count(bytes: &[u8], origin: &Path) -> Result<usize, Error> {
     let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
         .map_err(|e| Error::bad_file(origin, format!("not a safetensors file: {e}")))?;
-    Ok(header.tensors().values().map(|info| info.shape.iter().product::<usize>()).sum())
+    Ok(header
+        .tensors()
+        .iter()
+        .filter(|(name, _)| !name.starts_with(crate::scene_map::TENSOR_PREFIX))
+        .map(|(_, info)| info.shape.iter().product::<usize>())
+        .sum())
 }
 
 /// Writes `bytes` to `path` through a temporary file and a rename.
@@ -224,6 +241,8 @@ pub fn load(
     let mut names = Vec::new();
     for (index, (name, bytes, origin)) in scenes.iter().enumerate() {
         let (mut found, _) = read_tensors(bytes, origin, device)?;
+        // The map is checked here and read by `SceneMap::from_blob` where it is used.
+        SceneMap::take_from(&mut found, origin)?;
         take_expected(
             &mut found,
             scene_expected.clone(),

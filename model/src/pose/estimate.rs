@@ -14,6 +14,10 @@ pub struct PoseEstimate {
     /// Camera-to-world pose; present only when the verdict is `Localized`, so a frame the
     /// solver cannot trust never carries a pose.
     pub pose: Option<CameraPose>,
+    /// The refined best hypothesis whatever the verdict, for checks that come after the
+    /// solver's own (the photometric map's); never reported as a pose.
+    #[serde(skip)]
+    pub candidate: Option<WorldToCamera>,
     /// Correspondences given.
     pub correspondences: usize,
     /// Inliers of the final pose (or of the best hypothesis when not localized).
@@ -76,6 +80,20 @@ pub enum NotLocalizedReason {
         median_sigma_m: f64,
         limit_m: f64,
     },
+    /// Too few of the scene map's points are in view at the solver's pose to check it.
+    MapNotVisible {
+        required: usize,
+    },
+    /// At the aligned pose, the map's brightness does not agree with the image.
+    ImageMismatch {
+        correlation: f64,
+        required: f64,
+    },
+    /// The alignment moved the camera too far from the solver's pose to trust either.
+    AlignmentDrift {
+        shift_m: f64,
+        limit_m: f64,
+    },
 }
 
 impl fmt::Display for NotLocalizedReason {
@@ -103,6 +121,16 @@ impl fmt::Display for NotLocalizedReason {
                 f,
                 "inlier coordinates uncertain: median sigma {median_sigma_m:.3} m, {limit_m:.3} m allowed"
             ),
+            NotLocalizedReason::MapNotVisible { required } => {
+                write!(f, "fewer than {required} map points in view")
+            }
+            NotLocalizedReason::ImageMismatch { correlation, required } => write!(
+                f,
+                "image does not match the map: correlation {correlation:.2}, {required:.2} required"
+            ),
+            NotLocalizedReason::AlignmentDrift { shift_m, limit_m } => {
+                write!(f, "alignment moved the camera {shift_m:.2} m, {limit_m:.2} m allowed")
+            }
         }
     }
 }
@@ -138,7 +166,7 @@ impl CameraPose {
     }
 
     /// Camera-to-world pose of a world-to-camera motion; the rotation is re-orthonormalised.
-    pub(crate) fn from_world_to_camera(motion: &WorldToCamera) -> CameraPose {
+    pub fn from_world_to_camera(motion: &WorldToCamera) -> CameraPose {
         let rotation = Rotation3::from_matrix(&motion.rotation);
         let world_to_camera = Isometry3::from_parts(
             Translation3::from(motion.translation),

@@ -63,6 +63,7 @@ pub fn solve_pose(
     let mut estimate = PoseEstimate {
         verdict: Verdict::NotLocalized { reason: NotLocalizedReason::NoHypothesis },
         pose: None,
+        candidate: None,
         correspondences: n,
         inliers: 0,
         inlier_ratio: 0.0,
@@ -91,6 +92,7 @@ pub fn solve_pose(
         rotation_deg: rotation.to_degrees(),
         position_m: position,
     });
+    estimate.candidate = Some(refined.pose);
     estimate.verdict = verdict(&estimate, options);
     if estimate.is_localized() {
         estimate.pose = Some(CameraPose::from_world_to_camera(&refined.pose));

@@ -9,6 +9,7 @@ use ofvl_model::dataset::NovelViewConfig;
 use ofvl_model::net::SceneInit;
 use ofvl_model::net::finetune::{BufferConfig, FinetuneEvent};
 use ofvl_model::new_scene::{NewSceneOptions, learn_scene};
+use ofvl_model::scene_map::MapOptions;
 
 /// Fine-tune a new scene's task-specific parameters (w~ of layers whose score is >= lambda,
 /// BN, SE, head) against the frozen shared weights of BASE, and write its blob to
@@ -74,6 +75,10 @@ pub struct AddSceneArgs {
     /// Largest horizontal distance of a novel view's camera from a training camera (metres).
     #[arg(long, default_value_t = NovelViewConfig::default().offset)]
     novel_view_offset: f64,
+    /// Do not sample a photometric map (poses are then checked by the network's
+    /// uncertainty alone, and not refined).
+    #[arg(long)]
+    no_map: bool,
 }
 
 pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
@@ -107,13 +112,14 @@ pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
             offset: args.novel_view_offset,
             ..NovelViewConfig::default()
         },
+        map: (!args.no_map).then(MapOptions::default),
     };
     let bar = ProgressBar::new(args.steps as u64);
     bar.set_style(ProgressStyle::with_template(
         "{elapsed_precise} [{bar:30}] {pos}/{len} eta {eta} {msg}",
     )?);
     let mut heldout_error = None;
-    let report = learn_scene(&mut net, &name, init, &args.scene, &options, |event| {
+    let learned = learn_scene(&mut net, &name, init, &args.scene, &options, |event| {
         let progress = match event {
             FinetuneEvent::Caching { done, views } => {
                 bar.set_message(format!("computing frozen features: {done}/{views} views"));
@@ -137,9 +143,13 @@ pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
         ControlFlow::Continue(())
     })?;
     bar.finish_and_clear();
-    dir.save_scene(&net, report.scene, &args.scene)?;
+    let report = &learned.report;
+    dir.save_scene(&net, report.scene, learned.map.as_ref(), &args.scene)?;
+    let map = learned.map.as_ref().map_or("no map".to_owned(), |m| {
+        format!("map of {} points sampled in {:.1} s", m.len(), learned.map_time.as_secs_f64())
+    });
     println!(
-        "added scene {name:?} to {} in {} steps ({:.0} s{}): best held-out cell error {} m",
+        "added scene {name:?} to {} in {} steps ({:.0} s{}): best held-out cell error {} m; {map}",
         args.base.display(),
         report.steps,
         report.elapsed.as_secs_f64(),

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use candle_core::DType;
 use indicatif::{ProgressBar, ProgressStyle};
-use ofvl_model::localize::{LocalizeOptions, evaluate};
+use ofvl_model::localize::{LocalizeOptions, SceneModel, evaluate};
 use ofvl_model::net::InferenceNet;
 use ofvl_model::new_scene::test_frames;
 use ofvl_model::pose::metrics::Threshold;
@@ -36,6 +36,13 @@ pub struct EvalArgs {
     /// Smallest share of cells that must be inliers (default: the service's).
     #[arg(long)]
     min_inlier_ratio: Option<f64>,
+    /// Smallest brightness correlation of the scene map with the image at the aligned pose
+    /// (default: the service's).
+    #[arg(long)]
+    min_correlation: Option<f64>,
+    /// Ignore the scene's photometric map: report the solver's poses under its own checks.
+    #[arg(long)]
+    no_map: bool,
 }
 
 fn parse_threshold(text: &str) -> Result<Threshold, String> {
@@ -49,6 +56,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     let name = super::scene_name(args.name.as_deref(), &args.scene)?;
     let scene = net.scene_index(&name)?;
     let net = InferenceNet::new(&net, scene, DType::F32)?;
+    let map = if args.no_map { None } else { dir.scene_map(&name)? };
     let frames = test_frames(&args.scene, args.max_frames)?;
     let bar = ProgressBar::new(frames.len() as u64);
     bar.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}")?);
@@ -56,8 +64,10 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     options.max_inlier_sigma_m = args.max_inlier_sigma.unwrap_or(options.max_inlier_sigma_m);
     options.ransac.min_inlier_ratio =
         args.min_inlier_ratio.unwrap_or(options.ransac.min_inlier_ratio);
+    options.min_correlation = args.min_correlation.unwrap_or(options.min_correlation);
     let mut localized = 0;
-    let evaluation = evaluate(&net, &frames, &options, &args.within, |_, result| {
+    let model = SceneModel { net: &net, map: map.as_ref() };
+    let evaluation = evaluate(&model, &frames, &options, &args.within, |_, result| {
         localized += usize::from(result.error.is_some());
         bar.inc(1);
         bar.set_message(format!("{localized} localized"));

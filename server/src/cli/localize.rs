@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use candle_core::DType;
 use ofvl_model::camera::Intrinsics;
-use ofvl_model::localize::{LocalizeOptions, PoseReport, localize};
+use ofvl_model::localize::{LocalizeOptions, PoseReport, SceneModel, localize};
 use ofvl_model::net::InferenceNet;
 use serde_json::json;
 
@@ -36,9 +36,11 @@ pub struct LocalizeArgs {
 }
 
 pub fn run(args: &LocalizeArgs) -> anyhow::Result<()> {
-    let (_, net) = super::load_model(&args.base)?;
+    let (dir, net) = super::load_model(&args.base)?;
     let scene = net.scene_index(&args.scene)?;
     let net = InferenceNet::new(&net, scene, DType::F32)?;
+    let map = dir.scene_map(&args.scene)?;
+    let model = SceneModel { net: &net, map: map.as_ref() };
     let options = LocalizeOptions::default();
     for path in &args.images {
         let image = image::open(path)
@@ -46,9 +48,9 @@ pub fn run(args: &LocalizeArgs) -> anyhow::Result<()> {
             .to_rgb8();
         let (width, height) = image.dimensions();
         let intrinsics = Intrinsics::complete(width, height, args.fx, args.fy, (args.cx, args.cy));
-        let localization = localize(&net, &image, &intrinsics, &options)
+        let localization = localize(model, &image, &intrinsics, &options)
             .with_context(|| format!("localizing {}", path.display()))?;
-        let mut answer = serde_json::to_value(PoseReport::from(&localization.estimate))?;
+        let mut answer = serde_json::to_value(PoseReport::from(&localization))?;
         answer["image"] = json!(path.display().to_string());
         answer["intrinsics"] = serde_json::to_value(intrinsics)?;
         answer["timings_ms"] = serde_json::to_value(localization.timings_ms)?;

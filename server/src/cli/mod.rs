@@ -9,6 +9,7 @@ use ofvl_model::dataset::Dataset;
 use ofvl_model::model_dir::ModelDir;
 use ofvl_model::net::MultiSceneNet;
 
+mod add_map;
 mod add_scene;
 mod backends;
 mod eval;
@@ -42,6 +43,8 @@ enum Command {
     TrainBase(train_base::TrainBaseArgs),
     /// Learn a new scene against a frozen base model.
     AddScene(add_scene::AddSceneArgs),
+    /// Sample a scene's photometric map from its training frames into its blob.
+    AddMap(add_map::AddMapArgs),
     /// Evaluate a scene's test split: median errors and 5cm/5deg.
     Eval(eval::EvalArgs),
     /// Localize image files in a scene of a model folder; prints JSON.
@@ -59,6 +62,7 @@ impl Cli {
             Command::SolvePose(args) => solve_pose::run(&args),
             Command::TrainBase(args) => train_base::run(&args),
             Command::AddScene(args) => add_scene::run(&args),
+            Command::AddMap(args) => add_map::run(&args),
             Command::Eval(args) => eval::run(&args),
             Command::Localize(args) => localize::run(&args),
             Command::LearningCurve(args) => learning_curve::run(&args),

@@ -263,7 +263,7 @@ impl LearningCurve {
         for (scene, test) in self.frames.iter().enumerate() {
             let inference = InferenceNet::new(net, scene, candle_core::DType::F32)?;
             let evaluation = ofvl_model::localize::evaluate(
-                &inference,
+                &ofvl_model::localize::SceneModel { net: &inference, map: None },
                 test,
                 &ofvl_model::localize::LocalizeOptions::default(),
                 &[],

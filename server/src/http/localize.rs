@@ -133,7 +133,7 @@ async fn run(
     let net = loaded.clone();
     let (image, intrinsics) = (query.image, query.intrinsics);
     let localization =
-        tokio::task::spawn_blocking(move || localize(&net.net, &image, &intrinsics, &options))
+        tokio::task::spawn_blocking(move || localize(net.model(), &image, &intrinsics, &options))
             .await
             .map_err(|e| ApiError::Internal(format!("localization panicked: {e}")))?
             .map_err(|e| match e {
@@ -145,7 +145,7 @@ async fn run(
         scene_id: loaded.scene_id.clone(),
         scene: loaded.name.clone(),
         version: loaded.version,
-        pose: PoseReport::from(&localization.estimate),
+        pose: PoseReport::from(&localization),
         intrinsics,
         timings_ms: TimingsMs {
             decode: query.decode_ms,

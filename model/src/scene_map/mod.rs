@@ -1,0 +1,273 @@
+//! A scene's photometric map: surface points of its training frames with their brightness,
+//! stored in the scene's blob, and the alignment that refines a pose against it.
+//!
+//! Scene coordinate regression gives a pose within decimetres in minutes of training; the
+//! last centimetres, and the evidence that a pose is right, come from the images themselves:
+//! at the right pose, the map's points land on pixels of the brightness they were seen with.
+//! [`align`] moves the pose until they do (direct image alignment, coarse to fine), and the
+//! normalized correlation of brightness at the aligned pose is the verdict's evidence.
+//!
+//! Points: at half the training frames' resolution, the pixel of strongest gradient in each
+//! block of 4x4 (textured surfaces, edges), unprojected with its depth, one per 2 cm voxel.
+//! Intensities are kept at that half resolution, so a query is aligned at the scale the
+//! map was sampled at (its focal length times [`SceneMap::focal_px`] over the query's).
+
+mod align;
+mod gray;
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use rayon::prelude::*;
+
+pub use align::{Alignment, AlignmentOptions, align};
+pub use gray::GrayImage;
+
+use crate::Error;
+use crate::dataset::Frame;
+
+/// Tensor names in a scene blob (all under [`TENSOR_PREFIX`]).
+pub const TENSOR_PREFIX: &str = "map.";
+const POINTS: &str = "map.points";
+const INTENSITY: &str = "map.intensity";
+const DETAIL: &str = "map.detail";
+const FOCAL: &str = "map.focal_px";
+
+/// How a map is sampled from a scene's training frames.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapOptions {
+    /// Every this many training frames contributes points.
+    pub frame_step: usize,
+    /// Smallest brightness gradient (Sobel magnitude of intensities in 0..1 at half
+    /// resolution) of a point: plain surfaces say nothing about the pose.
+    pub min_gradient: f32,
+    /// One point per voxel of this size (metres), the one of strongest gradient.
+    pub voxel_m: f32,
+    /// Most points kept; above it the voxel grows until the map fits (1.3 MB at 100 000).
+    pub max_points: usize,
+}
+
+impl Default for MapOptions {
+    fn default() -> Self {
+        MapOptions { frame_step: 2, min_gradient: 0.01, voxel_m: 0.02, max_points: 100_000 }
+    }
+}
+
+/// Surface points (world frame, metres) with their brightness (0..255) and its detail.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneMap {
+    pub points: Vec<[f32; 3]>,
+    pub intensity: Vec<u8>,
+    /// Brightness minus its local mean ([`detail_image`]) as 128 + 254 x detail, clamped:
+    /// it matches the image only where the pose is right to a pixel or two, so its
+    /// correlation is the verdict, while the brightness itself guides the alignment.
+    pub detail: Vec<u8>,
+    /// Focal length (pixels) of the images the intensities were sampled from.
+    pub focal_px: f32,
+}
+
+/// A candidate point: world position, brightness, gradient.
+struct Sample {
+    point: [f32; 3],
+    intensity: u8,
+    detail: u8,
+    gradient: f32,
+}
+
+impl SceneMap {
+    /// Samples the map from `frames` (with depth).
+    pub fn build(frames: &[Frame], options: &MapOptions) -> Result<SceneMap, Error> {
+        if options.frame_step == 0 || options.voxel_m <= 0.0 || options.max_points == 0 {
+            return Err(Error::InvalidInput(format!("bad map options {options:?}")));
+        }
+        let chosen: Vec<&Frame> = frames.iter().step_by(options.frame_step).collect();
+        let first = chosen
+            .first()
+            .ok_or_else(|| Error::InvalidInput("a scene map needs training frames".into()))?;
+        let focal_px = (first.intrinsics.fx / 2.0) as f32;
+        let per_frame: Vec<Vec<Sample>> = chosen
+            .par_iter()
+            .map(|frame| frame_samples(frame, options))
+            .collect::<Result<_, _>>()?;
+        let samples: Vec<Sample> = per_frame.into_iter().flatten().collect();
+        let mut voxel = options.voxel_m;
+        loop {
+            let kept = strongest_per_voxel(&samples, voxel);
+            if kept.len() <= options.max_points {
+                return Ok(SceneMap {
+                    points: kept.iter().map(|&i| samples[i].point).collect(),
+                    intensity: kept.iter().map(|&i| samples[i].intensity).collect(),
+                    detail: kept.iter().map(|&i| samples[i].detail).collect(),
+                    focal_px,
+                });
+            }
+            voxel *= 1.25;
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// The map as scene-blob tensors.
+    pub fn tensors(&self) -> Result<BTreeMap<String, Tensor>, Error> {
+        let n = self.points.len();
+        let flat: Vec<f32> = self.points.iter().flatten().copied().collect();
+        let device = &Device::Cpu;
+        Ok(BTreeMap::from([
+            (POINTS.to_string(), Tensor::from_vec(flat, (n, 3), device)?),
+            (INTENSITY.to_string(), Tensor::from_vec(self.intensity.clone(), n, device)?),
+            (DETAIL.to_string(), Tensor::from_vec(self.detail.clone(), n, device)?),
+            (FOCAL.to_string(), Tensor::from_vec(vec![self.focal_px], 1, device)?),
+        ]))
+    }
+
+    /// Takes the map's tensors out of a scene blob's tensors: `None` when the blob has no
+    /// map (blobs written before maps existed), an error when it has a broken one.
+    pub fn take_from(
+        tensors: &mut HashMap<String, Tensor>,
+        origin: &Path,
+    ) -> Result<Option<SceneMap>, Error> {
+        let parts = [POINTS, INTENSITY, DETAIL, FOCAL].map(|name| tensors.remove(name));
+        let stray = tensors.keys().find(|k| k.starts_with(TENSOR_PREFIX)).cloned();
+        if let Some(name) = stray {
+            return Err(Error::bad_file(origin, format!("unexpected map tensor {name}")));
+        }
+        let [points, intensity, detail, focal] = parts;
+        let (points, intensity, detail, focal) = match (points, intensity, detail, focal) {
+            (None, None, None, None) => return Ok(None),
+            (Some(p), Some(i), Some(d), Some(f)) => (p, i, d, f),
+            _ => {
+                let message = "incomplete map: needs points, intensity, detail and focal_px";
+                return Err(Error::bad_file(origin, message));
+            }
+        };
+        let bad = |what: String| Error::bad_file(origin, what);
+        let n = points.dims().first().copied().unwrap_or(0);
+        if points.dims() != [n, 3] || points.dtype() != DType::F32 {
+            return Err(bad(format!(
+                "map.points is {:?} {:?}, expected f32 [N, 3]",
+                points.dtype(),
+                points.dims()
+            )));
+        }
+        for (name, t) in [(INTENSITY, &intensity), (DETAIL, &detail)] {
+            if t.dims() != [n] || t.dtype() != DType::U8 {
+                let (dtype, dims) = (t.dtype(), t.dims());
+                return Err(bad(format!("{name} is {dtype:?} {dims:?}, expected u8 [{n}]")));
+            }
+        }
+        if focal.dims() != [1] || focal.dtype() != DType::F32 {
+            return Err(bad("map.focal_px must be one f32".into()));
+        }
+        let focal_px = focal.to_vec1::<f32>()?[0];
+        let points: Vec<[f32; 3]> =
+            points.to_vec2::<f32>()?.into_iter().map(|p| [p[0], p[1], p[2]]).collect();
+        let finite = points.iter().flatten().all(|v| v.is_finite());
+        if !(finite && focal_px.is_finite() && focal_px > 0.0) {
+            return Err(bad("map has non-finite points or a bad focal length".into()));
+        }
+        Ok(Some(SceneMap {
+            points,
+            intensity: intensity.to_vec1::<u8>()?,
+            detail: detail.to_vec1::<u8>()?,
+            focal_px,
+        }))
+    }
+
+    /// Reads the map of a scene blob, if it has one.
+    pub fn from_blob(bytes: &[u8], origin: &Path) -> Result<Option<SceneMap>, Error> {
+        let mut tensors = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)
+            .map_err(|e| Error::bad_file(origin, format!("unreadable tensors: {e}")))?;
+        tensors.retain(|name, _| name.starts_with(TENSOR_PREFIX));
+        SceneMap::take_from(&mut tensors, origin)
+    }
+}
+
+/// One frame's candidate points: the strongest-gradient pixel of each 4x4 block at half
+/// resolution, where the gradient is at least the minimum and the depth is valid.
+fn frame_samples(frame: &Frame, options: &MapOptions) -> Result<Vec<Sample>, Error> {
+    let rgb = frame.load_color()?;
+    let depth = frame.load_depth()?;
+    let half = GrayImage::from_rgb(&rgb).half();
+    let detail = detail_image(&half);
+    let (gx, gy) = half.sobel();
+    let k = frame.intrinsics;
+    const BLOCK: usize = 4;
+    let mut samples = Vec::new();
+    for by in 0..half.height / BLOCK {
+        for bx in 0..half.width / BLOCK {
+            let mut best: Option<(usize, usize, f32)> = None;
+            for y in by * BLOCK..(by + 1) * BLOCK {
+                for x in bx * BLOCK..(bx + 1) * BLOCK {
+                    let i = y * half.width + x;
+                    let g = gx.data[i].hypot(gy.data[i]);
+                    if best.is_none_or(|(_, _, b)| g > b) {
+                        best = Some((x, y, g));
+                    }
+                }
+            }
+            let Some((x, y, gradient)) = best.filter(|b| b.2 >= options.min_gradient) else {
+                continue;
+            };
+            // The half-resolution pixel (x, y) averages full-resolution pixels 2x..2x+1:
+            // its centre is (2x + 0.5, 2y + 0.5). All four need depth, and the same surface
+            // (on a depth edge the brightness mixes two surfaces).
+            let depths: Vec<f32> = (0..4)
+                .filter_map(|j| depth.get((2 * x + j % 2) as i64, (2 * y + j / 2) as i64))
+                .filter(|d| d.is_finite() && *d > 0.0)
+                .collect();
+            let (near, far) =
+                depths.iter().fold((f32::MAX, 0.0f32), |(a, b), &d| (a.min(d), b.max(d)));
+            if depths.len() < 4 || far > near * 1.03 + 0.01 {
+                continue;
+            }
+            let z = 0.25 * depths.iter().sum::<f32>();
+            let camera = k.unproject(2.0 * x as f64 + 0.5, 2.0 * y as f64 + 0.5, f64::from(z));
+            let world = frame.pose * camera;
+            let i = y * half.width + x;
+            samples.push(Sample {
+                point: [world.x as f32, world.y as f32, world.z as f32],
+                intensity: (half.data[i] * 255.0).round().clamp(0.0, 255.0) as u8,
+                detail: encode_detail(detail.data[i]),
+                gradient,
+            });
+        }
+    }
+    Ok(samples)
+}
+
+/// Brightness minus its local mean (Gaussian of sigma 2 pixels): what is left of an image
+/// once lighting and blur are taken away.
+pub fn detail_image(image: &GrayImage) -> GrayImage {
+    let mean = image.blurred(2.0);
+    let data = image.data.iter().zip(&mean.data).map(|(v, m)| v - m).collect();
+    GrayImage { width: image.width, height: image.height, data }
+}
+
+fn encode_detail(detail: f32) -> u8 {
+    (128.0 + 254.0 * detail).round().clamp(0.0, 255.0) as u8
+}
+
+/// Indices of the strongest-gradient sample in each voxel, in a deterministic order.
+fn strongest_per_voxel(samples: &[Sample], voxel: f32) -> Vec<usize> {
+    let mut best: HashMap<[i32; 3], usize> = HashMap::new();
+    for (i, s) in samples.iter().enumerate() {
+        let key = s.point.map(|v| (v / voxel).floor() as i32);
+        best.entry(key)
+            .and_modify(|j| {
+                if s.gradient > samples[*j].gradient {
+                    *j = i;
+                }
+            })
+            .or_insert(i);
+    }
+    let mut kept: Vec<usize> = best.into_values().collect();
+    kept.sort_unstable();
+    kept
+}

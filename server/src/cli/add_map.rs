@@ -1,0 +1,42 @@
+//! `ofvl add-map`: sample (or re-sample) the photometric map of a scene already in a model
+//! folder, from its training frames, and rewrite that scene's blob with it.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use ofvl_model::dataset::{Dataset, Split};
+use ofvl_model::scene_map::{MapOptions, SceneMap};
+
+/// Give a scene of BASE a photometric map sampled from its training split: localization then
+/// refines its poses against the images and checks them by the map's brightness. The scene's
+/// network tensors stay as they are; no other blob changes.
+#[derive(clap::Args)]
+pub struct AddMapArgs {
+    /// Model folder.
+    #[arg(long)]
+    base: PathBuf,
+    /// The scene's folder (its training split is sampled).
+    #[arg(long)]
+    scene: PathBuf,
+    /// Scene name in the model; default: the folder's name.
+    #[arg(long)]
+    name: Option<String>,
+}
+
+pub fn run(args: &AddMapArgs) -> anyhow::Result<()> {
+    let (dir, net) = super::load_model(&args.base)?;
+    let name = super::scene_name(args.name.as_deref(), &args.scene)?;
+    let scene = net.scene_index(&name)?;
+    let started = Instant::now();
+    let frames = Dataset::open(&args.scene, Split::Train)?.frames;
+    let map = SceneMap::build(&frames, &MapOptions::default())?;
+    dir.save_scene(&net, scene, Some(&map), &args.scene)?;
+    println!(
+        "scene {name:?} of {}: map of {} points from {} training frames in {:.1} s",
+        args.base.display(),
+        map.len(),
+        frames.len(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
