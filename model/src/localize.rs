@@ -30,13 +30,10 @@ pub struct LocalizeOptions {
     pub ransac: RansacOptions,
     /// Largest median predicted sigma (metres) of the inliers for a pose to be trusted.
     pub max_inlier_sigma_m: f64,
-    /// Alignment against the scene's map, for scenes that have one.
+    /// Alignment against the scene's map, for scenes that have one. With a map, its
+    /// `min_correlation` is the verdict (the solver's own checks are then not used: the
+    /// map's evidence is stronger than the network's uncertainty).
     pub alignment: AlignmentOptions,
-    /// With a map, the verdict: the smallest correlation of map and image at the aligned
-    /// pose ([`crate::scene_map::Alignment::correlation`]) for it to be reported (the
-    /// solver's own checks are then not used: the map's evidence is stronger than the
-    /// network's uncertainty).
-    pub min_correlation: f64,
     /// With a map, the farthest the alignment may move the camera from the solver's pose
     /// (metres) and still be trusted.
     pub max_alignment_shift_m: f64,
@@ -48,7 +45,6 @@ impl Default for LocalizeOptions {
             ransac: RansacOptions { min_inlier_ratio: 0.2, ..RansacOptions::default() },
             max_inlier_sigma_m: 0.15,
             alignment: AlignmentOptions::default(),
-            min_correlation: 0.25,
             max_alignment_shift_m: 1.0,
         }
     }
@@ -79,6 +75,8 @@ pub struct Timings {
     /// Resizing and the network.
     pub network: f64,
     pub solver: f64,
+    /// Alignment to the scene's map (0 without one).
+    pub alignment: f64,
     pub total: f64,
 }
 
@@ -264,12 +262,10 @@ pub fn check_with_map(
         shift_m: (centre(&aligned.pose) - centre(&start)).norm(),
         turn_deg: ((turn - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees(),
     };
-    estimate.verdict = if check.correlation < options.min_correlation {
+    let required = options.alignment.min_correlation;
+    estimate.verdict = if check.correlation < required {
         Verdict::NotLocalized {
-            reason: NotLocalizedReason::ImageMismatch {
-                correlation: check.correlation,
-                required: options.min_correlation,
-            },
+            reason: NotLocalizedReason::ImageMismatch { correlation: check.correlation, required },
         }
     } else if check.shift_m > options.max_alignment_shift_m {
         Verdict::NotLocalized {
@@ -296,6 +292,7 @@ pub fn localize(
     let prediction = predict(scene.net, rgb, intrinsics)?;
     let predicted = Instant::now();
     let mut estimate = solve(&prediction, options)?;
+    let solved = Instant::now();
     let alignment =
         scene.map.and_then(|map| check_with_map(&mut estimate, map, rgb, intrinsics, options));
     let done = Instant::now();
@@ -305,7 +302,8 @@ pub fn localize(
         alignment,
         timings_ms: Timings {
             network: ms(start, predicted),
-            solver: ms(predicted, done),
+            solver: ms(predicted, solved),
+            alignment: ms(solved, done),
             total: ms(start, done),
         },
     })

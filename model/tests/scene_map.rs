@@ -90,7 +90,7 @@ fn alignment_brings_a_rough_pose_to_the_truth() {
     let options = AlignmentOptions::default();
     // Frames the map did not sample (it takes every second one), from rough starts: each
     // comes to within a centimetre, and nearly all are judged right by the verdict's test.
-    let required = ofvl_model::localize::LocalizeOptions::default().min_correlation;
+    let required = options.min_correlation;
     let (mut tried, mut trusted) = (0, 0);
     for frame in frames.iter().skip(1).step_by(10) {
         let image = GrayImage::from_rgb(&frame.load_color().unwrap());

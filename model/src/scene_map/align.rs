@@ -31,6 +31,11 @@ pub struct AlignmentOptions {
     /// few degrees, more than the descent's basin.
     pub search_deg: f64,
     pub search_step_deg: f64,
+    /// Descents tried from the best turns of the search (each at least 3 steps from the
+    /// others), best first, until one reaches `min_correlation`.
+    pub starts: usize,
+    /// The verdict's threshold on [`Alignment::correlation`].
+    pub min_correlation: f64,
 }
 
 impl Default for AlignmentOptions {
@@ -41,6 +46,8 @@ impl Default for AlignmentOptions {
             min_points: 300,
             search_deg: 14.0,
             search_step_deg: 2.0,
+            starts: 6,
+            min_correlation: 0.25,
         }
     }
 }
@@ -110,6 +117,34 @@ struct Sums {
     visible: Vec<(usize, f32, f32)>,
 }
 
+/// Points per parallel chunk; a multiple of every stride used, so that chunks see the same
+/// points as one pass would, and sums are merged in chunk order (the same on any thread
+/// count).
+const CHUNK: usize = 8192;
+
+impl Sums {
+    fn empty() -> Sums {
+        Sums {
+            points: 0,
+            cost: 0.0,
+            hessian: Mat8::zeros(),
+            gradient: Vec8::zeros(),
+            pairs: Vec::new(),
+            visible: Vec::new(),
+        }
+    }
+
+    fn merge(mut self, other: Sums) -> Sums {
+        self.points += other.points;
+        self.cost += other.cost;
+        self.hessian += other.hessian;
+        self.gradient += other.gradient;
+        self.pairs.extend(other.pairs);
+        self.visible.extend(other.visible);
+        self
+    }
+}
+
 /// Projects the map (every `stride`-th point) at `pose` and collects the visible points'
 /// brightness pairs; with `huber` (a Huber threshold), also the robust normal equations of
 /// the residual image(u) - (gain * map + offset).
@@ -122,74 +157,105 @@ fn evaluate(
     stride: usize,
 ) -> Sums {
     const BIN: f64 = 4.0;
+    debug_assert!(CHUNK.is_multiple_of(stride));
     let (w, h) = (level.image.width, level.image.height);
     let k = level.k;
     let (bins_x, bins_y) = ((w as f64 / BIN) as usize + 1, (h as f64 / BIN) as usize + 1);
+    let projected: Vec<(usize, usize, f64, f64, Vector3<f64>)> = map
+        .points
+        .par_chunks(CHUNK)
+        .enumerate()
+        .flat_map_iter(|(chunk, points)| {
+            points.iter().enumerate().step_by(stride).filter_map(move |(offset, p)| {
+                let world = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                let c = pose.rotation * world + pose.translation;
+                if c.z < 0.1 {
+                    return None;
+                }
+                let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
+                if u < 1.0 || v < 1.0 || u >= (w - 2) as f64 || v >= (h - 2) as f64 {
+                    return None;
+                }
+                let bin = (v / BIN) as usize * bins_x + (u / BIN) as usize;
+                Some((chunk * CHUNK + offset, bin, u, v, c))
+            })
+        })
+        .collect();
     let mut nearest = vec![f64::INFINITY; bins_x * bins_y];
-    let mut projected = Vec::new();
-    for (index, p) in map.points.iter().enumerate().step_by(stride) {
-        let c =
-            pose.rotation * Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64) + pose.translation;
-        if c.z < 0.1 {
-            continue;
-        }
-        let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
-        if u < 1.0 || v < 1.0 || u >= (w - 2) as f64 || v >= (h - 2) as f64 {
-            continue;
-        }
-        let bin = (v / BIN) as usize * bins_x + (u / BIN) as usize;
+    for &(_, bin, _, _, c) in &projected {
         nearest[bin] = nearest[bin].min(c.z);
-        projected.push((index, bin, u, v, c));
     }
-    let (gain, offset) = brightness;
-    let mut sums = Sums {
-        points: 0,
-        cost: 0.0,
-        hessian: Mat8::zeros(),
-        gradient: Vec8::zeros(),
-        pairs: Vec::new(),
-        visible: Vec::new(),
-    };
-    for (index, bin, u, v, c) in projected {
-        if c.z > nearest[bin] * 1.03 + 0.02 {
-            continue;
-        }
-        let (uf, vf) = (u as f32, v as f32);
-        let observed = f64::from(level.image.bilinear(uf, vf));
-        let expected = f64::from(map.intensity[index]) / 255.0;
-        sums.points += 1;
-        sums.pairs.push((observed, expected));
-        sums.visible.push((index, uf, vf));
-        let Some(huber) = huber else { continue };
-        let r = observed - (gain * expected + offset);
-        let (dx, dy) = (f64::from(level.gx.bilinear(uf, vf)), f64::from(level.gy.bilinear(uf, vf)));
-        // d(image)/d(camera point), then the left perturbation [translation, rotation]:
-        // d(camera point) = v + w x c, so d/dw = c x d/dc.
-        let iz = 1.0 / c.z;
-        let d_camera = Vector3::new(
-            dx * k.fx * iz,
-            dy * k.fy * iz,
-            -(dx * k.fx * c.x + dy * k.fy * c.y) * iz * iz,
-        );
-        let d_rotation = c.cross(&d_camera);
-        let jacobian = Vec8::from_column_slice(&[
-            d_camera.x,
-            d_camera.y,
-            d_camera.z,
-            d_rotation.x,
-            d_rotation.y,
-            d_rotation.z,
-            -expected,
-            -1.0,
-        ]);
-        let a = r.abs();
-        let (weight, cost) =
-            if a <= huber { (1.0, 0.5 * r * r) } else { (huber / a, huber * (a - 0.5 * huber)) };
-        sums.cost += cost;
-        sums.hessian += weight * jacobian * jacobian.transpose();
-        sums.gradient += weight * r * jacobian;
-    }
-    sums
+    let partial: Vec<Sums> = projected
+        .par_chunks(CHUNK)
+        .map(|chunk| {
+            let mut sums = Sums::empty();
+            for &(index, bin, u, v, c) in chunk {
+                if c.z <= nearest[bin] * 1.03 + 0.02 {
+                    accumulate(
+                        &mut sums,
+                        map,
+                        level,
+                        index,
+                        (u as f32, v as f32),
+                        &c,
+                        brightness,
+                        huber,
+                    );
+                }
+            }
+            sums
+        })
+        .collect();
+    partial.into_iter().fold(Sums::empty(), Sums::merge)
+}
+
+/// Adds one visible point (map `index`, seen at pixel `at`, camera point `c`) to `sums`.
+#[allow(clippy::too_many_arguments)]
+fn accumulate(
+    sums: &mut Sums,
+    map: &SceneMap,
+    level: &Level,
+    index: usize,
+    at: (f32, f32),
+    c: &Vector3<f64>,
+    (gain, offset): (f64, f64),
+    huber: Option<f64>,
+) {
+    let (uf, vf) = at;
+    let k = level.k;
+    let observed = f64::from(level.image.bilinear(uf, vf));
+    let expected = f64::from(map.intensity[index]) / 255.0;
+    sums.points += 1;
+    sums.pairs.push((observed, expected));
+    sums.visible.push((index, uf, vf));
+    let Some(huber) = huber else { return };
+    let r = observed - (gain * expected + offset);
+    let (dx, dy) = (f64::from(level.gx.bilinear(uf, vf)), f64::from(level.gy.bilinear(uf, vf)));
+    // d(image)/d(camera point), then the left perturbation [translation, rotation]:
+    // d(camera point) = v + w x c, so d/dw = c x d/dc.
+    let iz = 1.0 / c.z;
+    let d_camera = Vector3::new(
+        dx * k.fx * iz,
+        dy * k.fy * iz,
+        -(dx * k.fx * c.x + dy * k.fy * c.y) * iz * iz,
+    );
+    let d_rotation = c.cross(&d_camera);
+    let jacobian = Vec8::from_column_slice(&[
+        d_camera.x,
+        d_camera.y,
+        d_camera.z,
+        d_rotation.x,
+        d_rotation.y,
+        d_rotation.z,
+        -expected,
+        -1.0,
+    ]);
+    let a = r.abs();
+    let (weight, cost) =
+        if a <= huber { (1.0, 0.5 * r * r) } else { (huber / a, huber * (a - 0.5 * huber)) };
+    sums.cost += cost;
+    sums.hessian += weight * jacobian * jacobian.transpose();
+    sums.gradient += weight * r * jacobian;
 }
 
 /// Least-squares gain and offset mapping map brightness to image brightness.
@@ -249,46 +315,59 @@ fn updated(pose: &WorldToCamera, step: &Vec8) -> WorldToCamera {
     WorldToCamera { rotation: r, translation: rotation * pose.translation + translation }
 }
 
-/// The turn of `pose` about its camera's x and y axes (see [`AlignmentOptions::search_deg`])
-/// whose view of every 4th map point correlates best with `level`.
-fn search_turn(
+/// Turns of `pose` about its camera's x and y axes (see [`AlignmentOptions::search_deg`]),
+/// best first by how well their view of every 4th map point correlates with `level`: the
+/// best and, up to `options.starts` in all, the next best at least 3 steps from those taken.
+fn search_turns(
     map: &SceneMap,
     level: &Level,
     pose: &WorldToCamera,
     options: &AlignmentOptions,
     min_points: usize,
-) -> WorldToCamera {
+) -> Vec<WorldToCamera> {
     let steps = if options.search_step_deg > 0.0 {
         (options.search_deg / options.search_step_deg).floor().max(0.0) as i64
     } else {
         0
     };
     let step = options.search_step_deg.to_radians();
-    let turns: Vec<WorldToCamera> = (-steps..=steps)
-        .flat_map(|i| (-steps..=steps).map(move |j| (i, j)))
-        .map(|(i, j)| {
-            let turn = Rotation3::new(Vector3::new(i as f64 * step, j as f64 * step, 0.0));
-            WorldToCamera {
-                rotation: turn.matrix() * pose.rotation,
-                translation: turn * pose.translation,
-            }
-        })
-        .collect();
-    let scored: Vec<(f64, usize)> = turns
+    let grid: Vec<(i64, i64)> =
+        (-steps..=steps).flat_map(|i| (-steps..=steps).map(move |j| (i, j))).collect();
+    let turned = |&(i, j): &(i64, i64)| {
+        let turn = Rotation3::new(Vector3::new(i as f64 * step, j as f64 * step, 0.0));
+        WorldToCamera {
+            rotation: turn.matrix() * pose.rotation,
+            translation: turn * pose.translation,
+        }
+    };
+    let mut scored: Vec<(f64, usize)> = grid
         .par_iter()
         .enumerate()
-        .map(|(index, turn)| {
-            let sums = evaluate(map, level, turn, (1.0, 0.0), None, 4);
-            let score = if sums.points * 4 >= min_points { correlation(&sums.pairs) } else { -1.0 };
-            (score, index)
+        .map(|(index, cell)| {
+            let sums = evaluate(map, level, &turned(cell), (1.0, 0.0), None, 4);
+            (if sums.points * 4 >= min_points { correlation(&sums.pairs) } else { -1.0 }, index)
         })
         .collect();
-    // Ties (and the untouched pose among equals) resolve to the earliest turn.
-    let best = scored.iter().fold((f64::NEG_INFINITY, 0), |b, &s| if s.0 > b.0 { s } else { b });
-    if best.0 > f64::NEG_INFINITY { turns[best.1] } else { *pose }
+    // Best first; ties keep grid order, so the result does not depend on the thread count.
+    scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+    let mut chosen: Vec<(i64, i64)> = Vec::new();
+    for &(score, index) in &scored {
+        if chosen.len() >= options.starts.max(1) || score < -0.5 {
+            break;
+        }
+        let (i, j) = grid[index];
+        if chosen.iter().all(|&(a, b)| (a - i).abs().max((b - j).abs()) >= 3) {
+            chosen.push((i, j));
+        }
+    }
+    if chosen.is_empty() {
+        return vec![*pose];
+    }
+    chosen.iter().map(turned).collect()
 }
 
-/// Aligns `image` (intrinsics `k`) to `map` starting at `start`; `None` when too few map
+/// Aligns `image` (intrinsics `k`) to `map` starting at `start`: descents from the best
+/// turns of the search until one is trusted (or the best of them); `None` when too few map
 /// points are visible to judge.
 pub fn align(
     map: &SceneMap,
@@ -298,13 +377,37 @@ pub fn align(
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
     let levels = pyramid(image, k, f64::from(map.focal_px), options.levels.max(1));
-    let mut pose = *start;
+    let coarsest = levels.len() - 1;
+    let turns = search_turns(map, &levels[coarsest], start, options, min_points(options, coarsest));
+    let mut best: Option<Alignment> = None;
+    for turn in turns {
+        let Some(aligned) = descend(map, &levels, turn, options) else { continue };
+        let trusted = aligned.correlation >= options.min_correlation;
+        if best.is_none_or(|b| aligned.correlation > b.correlation) {
+            best = Some(aligned);
+        }
+        if trusted {
+            break;
+        }
+    }
+    best
+}
+
+/// Fewest visible points at pyramid level `depth` (a quarter per level down).
+fn min_points(options: &AlignmentOptions, depth: usize) -> usize {
+    (options.min_points >> (2 * depth)).max(20)
+}
+
+/// Levenberg-Marquardt from `pose`, coarse to fine.
+fn descend(
+    map: &SceneMap,
+    levels: &[Level],
+    mut pose: WorldToCamera,
+    options: &AlignmentOptions,
+) -> Option<Alignment> {
     let mut iterations = 0;
     for (depth, level) in levels.iter().enumerate().rev() {
-        let min_points = (options.min_points >> (2 * depth)).max(20);
-        if depth + 1 == levels.len() {
-            pose = search_turn(map, level, &pose, options, min_points);
-        }
+        let min_points = min_points(options, depth);
         let probe = evaluate(map, level, &pose, (1.0, 0.0), None, 1);
         if probe.points < min_points {
             return None;

@@ -64,7 +64,8 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     options.max_inlier_sigma_m = args.max_inlier_sigma.unwrap_or(options.max_inlier_sigma_m);
     options.ransac.min_inlier_ratio =
         args.min_inlier_ratio.unwrap_or(options.ransac.min_inlier_ratio);
-    options.min_correlation = args.min_correlation.unwrap_or(options.min_correlation);
+    options.alignment.min_correlation =
+        args.min_correlation.unwrap_or(options.alignment.min_correlation);
     let mut localized = 0;
     let model = SceneModel { net: &net, map: map.as_ref() };
     let evaluation = evaluate(&model, &frames, &options, &args.within, |_, result| {

@@ -40,6 +40,7 @@ pub struct TimingsMs {
     queue: f64,
     network: f64,
     solver: f64,
+    alignment: f64,
     total: f64,
 }
 
@@ -140,7 +141,7 @@ async fn run(
                 ofvl_model::Error::InvalidInput(message) => ApiError::Unprocessable(message),
                 other => ApiError::Internal(other.to_string()),
             })?;
-    let Timings { network, solver, total } = localization.timings_ms;
+    let Timings { network, solver, alignment, total } = localization.timings_ms;
     Ok(LocalizeResponse {
         scene_id: loaded.scene_id.clone(),
         scene: loaded.name.clone(),
@@ -152,6 +153,7 @@ async fn run(
             queue: queue_ms,
             network,
             solver,
+            alignment,
             total: query.decode_ms + queue_ms + total,
         },
     })
