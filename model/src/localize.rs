@@ -19,7 +19,7 @@ use crate::pose::{
     CameraPose, Correspondences, NotLocalizedReason, PoseEstimate, RansacOptions, Verdict,
     WorldToCamera, solve_pose,
 };
-use crate::scene_map::{AlignmentOptions, GrayImage, SceneMap, align};
+use crate::scene_map::{AlignmentOptions, GrayImage, SceneMap, align, relocalize};
 
 /// How a frame is localized from the network's output. The RANSAC defaults suit a dense grid
 /// of network predictions: a higher inlier ratio than for generic correspondence sets, and a
@@ -34,9 +34,6 @@ pub struct LocalizeOptions {
     /// `min_correlation` is the verdict (the solver's own checks are then not used: the
     /// map's evidence is stronger than the network's uncertainty).
     pub alignment: AlignmentOptions,
-    /// With a map, the farthest the alignment may move the camera from the solver's pose
-    /// (metres) and still be trusted.
-    pub max_alignment_shift_m: f64,
 }
 
 impl Default for LocalizeOptions {
@@ -45,7 +42,6 @@ impl Default for LocalizeOptions {
             ransac: RansacOptions { min_inlier_ratio: 0.2, ..RansacOptions::default() },
             max_inlier_sigma_m: 0.15,
             alignment: AlignmentOptions::default(),
-            max_alignment_shift_m: 1.0,
         }
     }
 }
@@ -64,9 +60,19 @@ pub struct AlignmentCheck {
     pub correlation: f64,
     /// Map points visible at the aligned pose.
     pub points: usize,
-    /// How far the alignment moved the camera from the solver's pose (metres, degrees).
-    pub shift_m: f64,
-    pub turn_deg: f64,
+    /// Where the alignment that is reported started.
+    pub start: AlignmentStart,
+    /// How far the aligned camera is from the solver's pose (metres), when there was one.
+    pub shift_m: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AlignmentStart {
+    /// The solver's best hypothesis.
+    Solver,
+    /// The map's keyframes (the solver's pose did not align).
+    Keyframes,
 }
 
 /// Where the time of one localization went, in milliseconds.
@@ -83,7 +89,7 @@ pub struct Timings {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Localization {
     pub estimate: PoseEstimate,
-    /// Present when the scene has a map and the solver found a hypothesis.
+    /// Present when the scene has a map that some alignment could be judged against.
     pub alignment: Option<AlignmentCheck>,
     pub timings_ms: Timings,
 }
@@ -235,8 +241,10 @@ pub fn solve(
     Ok(estimate)
 }
 
-/// Aligns the image to the map from the solver's best hypothesis and replaces the verdict
-/// by the map's: the aligned pose when brightness agrees, else not localized.
+/// Aligns the image to the map and replaces the verdict by the map's: the aligned pose when
+/// the map's detail agrees with the image, else not localized. The alignment starts from the
+/// solver's best hypothesis; when that does not align (or there is none), from the map's
+/// keyframes ([`relocalize`]).
 pub fn check_with_map(
     estimate: &mut PoseEstimate,
     map: &SceneMap,
@@ -244,35 +252,40 @@ pub fn check_with_map(
     intrinsics: &Intrinsics,
     options: &LocalizeOptions,
 ) -> Option<AlignmentCheck> {
-    let start = estimate.candidate?;
+    let candidate = estimate.candidate;
     estimate.pose = None;
     let image = GrayImage::from_rgb(rgb);
-    let Some(aligned) = align(map, &image, intrinsics, &start, &options.alignment) else {
+    let required = options.alignment.min_correlation;
+    let from_solver = candidate
+        .and_then(|start| align(map, &image, intrinsics, &start, &options.alignment))
+        .map(|a| (a, AlignmentStart::Solver));
+    let aligned = match from_solver {
+        Some((a, _)) if a.correlation >= required => from_solver,
+        _ => {
+            let searched = relocalize(map, &image, intrinsics, &options.alignment)
+                .map(|a| (a, AlignmentStart::Keyframes));
+            [from_solver, searched]
+                .into_iter()
+                .flatten()
+                .max_by(|a, b| a.0.correlation.total_cmp(&b.0.correlation))
+        }
+    };
+    let Some((aligned, start)) = aligned else {
         estimate.verdict = Verdict::NotLocalized {
             reason: NotLocalizedReason::MapNotVisible { required: options.alignment.min_points },
         };
         return None;
     };
     let centre = |p: &WorldToCamera| -(p.rotation.transpose() * p.translation);
-    let turn = (aligned.pose.rotation * start.rotation.transpose()).trace();
     let check = AlignmentCheck {
         correlation: aligned.correlation,
-
         points: aligned.points,
-        shift_m: (centre(&aligned.pose) - centre(&start)).norm(),
-        turn_deg: ((turn - 1.0) / 2.0).clamp(-1.0, 1.0).acos().to_degrees(),
+        start,
+        shift_m: candidate.map(|c| (centre(&aligned.pose) - centre(&c)).norm()),
     };
-    let required = options.alignment.min_correlation;
     estimate.verdict = if check.correlation < required {
         Verdict::NotLocalized {
             reason: NotLocalizedReason::ImageMismatch { correlation: check.correlation, required },
-        }
-    } else if check.shift_m > options.max_alignment_shift_m {
-        Verdict::NotLocalized {
-            reason: NotLocalizedReason::AlignmentDrift {
-                shift_m: check.shift_m,
-                limit_m: options.max_alignment_shift_m,
-            },
         }
     } else {
         estimate.pose = Some(CameraPose::from_world_to_camera(&aligned.pose));

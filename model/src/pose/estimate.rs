@@ -89,11 +89,6 @@ pub enum NotLocalizedReason {
         correlation: f64,
         required: f64,
     },
-    /// The alignment moved the camera too far from the solver's pose to trust either.
-    AlignmentDrift {
-        shift_m: f64,
-        limit_m: f64,
-    },
 }
 
 impl fmt::Display for NotLocalizedReason {
@@ -128,9 +123,6 @@ impl fmt::Display for NotLocalizedReason {
                 f,
                 "image does not match the map: correlation {correlation:.2}, {required:.2} required"
             ),
-            NotLocalizedReason::AlignmentDrift { shift_m, limit_m } => {
-                write!(f, "alignment moved the camera {shift_m:.2} m, {limit_m:.2} m allowed")
-            }
         }
     }
 }

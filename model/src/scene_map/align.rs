@@ -47,7 +47,7 @@ impl Default for AlignmentOptions {
             search_deg: 14.0,
             search_step_deg: 2.0,
             starts: 6,
-            min_correlation: 0.25,
+            min_correlation: 0.4,
         }
     }
 }
@@ -60,7 +60,7 @@ pub struct Alignment {
     /// the view: the normalized correlation of the visible points' detail with the image's
     /// in each of 4 x 4 regions, the lower quartile over regions. Near 0 when the pose is
     /// off by more than a pixel or two in some part of the view (a pose that fits one wall
-    /// but not the rest), above 0.25 when it is right (docs/network.md, "The scene map").
+    /// but not the rest), mostly above 0.4 when it is right (docs/scene-map.md).
     pub correlation: f64,
     /// Visible map points at the finest level.
     pub points: usize,
@@ -315,22 +315,33 @@ fn updated(pose: &WorldToCamera, step: &Vec8) -> WorldToCamera {
     WorldToCamera { rotation: r, translation: rotation * pose.translation + translation }
 }
 
-/// Turns of `pose` about its camera's x and y axes (see [`AlignmentOptions::search_deg`]),
-/// best first by how well their view of every 4th map point correlates with `level`: the
-/// best and, up to `options.starts` in all, the next best at least 3 steps from those taken.
+/// A grid of camera turns to score.
+struct Search {
+    reach_deg: f64,
+    step_deg: f64,
+    /// Every this many map points is projected.
+    stride: usize,
+    /// Turns returned at most.
+    keep: usize,
+}
+
+/// Turns of `pose` about its camera's x and y axes on the `search` grid, best first by how
+/// well their view of the map correlates with `level` (with that score): the best and, up
+/// to `search.keep` in all, the next best at least 3 steps from those taken; none when too
+/// few points are in view.
 fn search_turns(
     map: &SceneMap,
     level: &Level,
     pose: &WorldToCamera,
-    options: &AlignmentOptions,
+    search: &Search,
     min_points: usize,
-) -> Vec<WorldToCamera> {
-    let steps = if options.search_step_deg > 0.0 {
-        (options.search_deg / options.search_step_deg).floor().max(0.0) as i64
+) -> Vec<(f64, WorldToCamera)> {
+    let steps = if search.step_deg > 0.0 {
+        (search.reach_deg / search.step_deg).floor().max(0.0) as i64
     } else {
         0
     };
-    let step = options.search_step_deg.to_radians();
+    let step = search.step_deg.to_radians();
     let grid: Vec<(i64, i64)> =
         (-steps..=steps).flat_map(|i| (-steps..=steps).map(move |j| (i, j))).collect();
     let turned = |&(i, j): &(i64, i64)| {
@@ -344,26 +355,24 @@ fn search_turns(
         .par_iter()
         .enumerate()
         .map(|(index, cell)| {
-            let sums = evaluate(map, level, &turned(cell), (1.0, 0.0), None, 4);
-            (if sums.points * 4 >= min_points { correlation(&sums.pairs) } else { -1.0 }, index)
+            let sums = evaluate(map, level, &turned(cell), (1.0, 0.0), None, search.stride);
+            let enough = sums.points * search.stride >= min_points;
+            (if enough { correlation(&sums.pairs) } else { -1.0 }, index)
         })
         .collect();
     // Best first; ties keep grid order, so the result does not depend on the thread count.
     scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
-    let mut chosen: Vec<(i64, i64)> = Vec::new();
+    let mut chosen: Vec<(f64, (i64, i64))> = Vec::new();
     for &(score, index) in &scored {
-        if chosen.len() >= options.starts.max(1) || score < -0.5 {
+        if chosen.len() >= search.keep.max(1) || score < -0.5 {
             break;
         }
         let (i, j) = grid[index];
-        if chosen.iter().all(|&(a, b)| (a - i).abs().max((b - j).abs()) >= 3) {
-            chosen.push((i, j));
+        if chosen.iter().all(|&(_, (a, b))| (a - i).abs().max((b - j).abs()) >= 3) {
+            chosen.push((score, (i, j)));
         }
     }
-    if chosen.is_empty() {
-        return vec![*pose];
-    }
-    chosen.iter().map(turned).collect()
+    chosen.iter().map(|(score, cell)| (*score, turned(cell))).collect()
 }
 
 /// Aligns `image` (intrinsics `k`) to `map` starting at `start`: descents from the best
@@ -378,10 +387,56 @@ pub fn align(
 ) -> Option<Alignment> {
     let levels = pyramid(image, k, f64::from(map.focal_px), options.levels.max(1));
     let coarsest = levels.len() - 1;
-    let turns = search_turns(map, &levels[coarsest], start, options, min_points(options, coarsest));
+    let search = Search {
+        reach_deg: options.search_deg,
+        step_deg: options.search_step_deg,
+        stride: 4,
+        keep: options.starts,
+    };
+    let turns = search_turns(map, &levels[coarsest], start, &search, min_points(options, coarsest));
+    descend_from(map, &levels, turns.into_iter().map(|(_, turn)| turn), options)
+}
+
+/// Aligns `image` to `map` without a start: the search around every keyframe of the map,
+/// then descents from the best turns of them all (as many as [`AlignmentOptions::starts`]).
+/// For a query whose solver pose does not align; `None` when no keyframe sees enough of it.
+pub fn relocalize(
+    map: &SceneMap,
+    image: &GrayImage,
+    k: &Intrinsics,
+    options: &AlignmentOptions,
+) -> Option<Alignment> {
+    let levels = pyramid(image, k, f64::from(map.focal_px), options.levels.max(1));
+    let coarsest = levels.len() - 1;
+    let min_points = min_points(options, coarsest);
+    // A narrower, sparser search per keyframe than around a solver's pose: there are many.
+    let search = Search {
+        reach_deg: options.search_deg / 2.0,
+        step_deg: options.search_step_deg,
+        stride: 16,
+        keep: 2,
+    };
+    let mut turns: Vec<(f64, WorldToCamera)> = map
+        .keyframes
+        .iter()
+        .flat_map(|keyframe| search_turns(map, &levels[coarsest], keyframe, &search, min_points))
+        .collect();
+    // Best first; the sort is stable, so ties keep keyframe order.
+    turns.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let starts = turns.into_iter().take(options.starts.max(1)).map(|(_, turn)| turn);
+    descend_from(map, &levels, starts, options)
+}
+
+/// Descents from `starts` in order until one is trusted; else the best of them.
+fn descend_from(
+    map: &SceneMap,
+    levels: &[Level],
+    starts: impl Iterator<Item = WorldToCamera>,
+    options: &AlignmentOptions,
+) -> Option<Alignment> {
     let mut best: Option<Alignment> = None;
-    for turn in turns {
-        let Some(aligned) = descend(map, &levels, turn, options) else { continue };
+    for turn in starts {
+        let Some(aligned) = descend(map, levels, turn, options) else { continue };
         let trusted = aligned.correlation >= options.min_correlation;
         if best.is_none_or(|b| aligned.correlation > b.correlation) {
             best = Some(aligned);

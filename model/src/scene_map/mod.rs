@@ -21,11 +21,12 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use rayon::prelude::*;
 
-pub use align::{Alignment, AlignmentOptions, align};
+pub use align::{Alignment, AlignmentOptions, align, relocalize};
 pub use gray::GrayImage;
 
 use crate::Error;
 use crate::dataset::Frame;
+use crate::pose::WorldToCamera;
 
 /// Tensor names in a scene blob (all under [`TENSOR_PREFIX`]).
 pub const TENSOR_PREFIX: &str = "map.";
@@ -33,6 +34,7 @@ const POINTS: &str = "map.points";
 const INTENSITY: &str = "map.intensity";
 const DETAIL: &str = "map.detail";
 const FOCAL: &str = "map.focal_px";
+const KEYFRAMES: &str = "map.keyframes";
 
 /// How a map is sampled from a scene's training frames.
 #[derive(Debug, Clone, PartialEq)]
@@ -46,11 +48,20 @@ pub struct MapOptions {
     pub voxel_m: f32,
     /// Most points kept; above it the voxel grows until the map fits (1.3 MB at 100 000).
     pub max_points: usize,
+    /// Most training camera poses kept (evenly spread) as starts for a search when the
+    /// solver's pose does not align.
+    pub max_keyframes: usize,
 }
 
 impl Default for MapOptions {
     fn default() -> Self {
-        MapOptions { frame_step: 2, min_gradient: 0.01, voxel_m: 0.02, max_points: 100_000 }
+        MapOptions {
+            frame_step: 2,
+            min_gradient: 0.01,
+            voxel_m: 0.02,
+            max_points: 100_000,
+            max_keyframes: 64,
+        }
     }
 }
 
@@ -65,6 +76,8 @@ pub struct SceneMap {
     pub detail: Vec<u8>,
     /// Focal length (pixels) of the images the intensities were sampled from.
     pub focal_px: f32,
+    /// Training camera poses, evenly spread over the capture.
+    pub keyframes: Vec<WorldToCamera>,
 }
 
 /// A candidate point: world position, brightness, gradient.
@@ -91,6 +104,13 @@ impl SceneMap {
             .map(|frame| frame_samples(frame, options))
             .collect::<Result<_, _>>()?;
         let samples: Vec<Sample> = per_frame.into_iter().flatten().collect();
+        let keyframe_step = frames.len().div_ceil(options.max_keyframes.max(1)).max(1);
+        // Stored as f32: keep exactly what a blob will hold.
+        let keyframes = frames
+            .iter()
+            .step_by(keyframe_step)
+            .map(|f| keyframe_pose(&keyframe_values(&world_to_camera(&f.pose)), Path::new("")))
+            .collect::<Result<_, _>>()?;
         let mut voxel = options.voxel_m;
         loop {
             let kept = strongest_per_voxel(&samples, voxel);
@@ -100,6 +120,7 @@ impl SceneMap {
                     intensity: kept.iter().map(|&i| samples[i].intensity).collect(),
                     detail: kept.iter().map(|&i| samples[i].detail).collect(),
                     focal_px,
+                    keyframes,
                 });
             }
             voxel *= 1.25;
@@ -118,12 +139,17 @@ impl SceneMap {
     pub fn tensors(&self) -> Result<BTreeMap<String, Tensor>, Error> {
         let n = self.points.len();
         let flat: Vec<f32> = self.points.iter().flatten().copied().collect();
+        let keyframes: Vec<f32> = self.keyframes.iter().flat_map(keyframe_values).collect();
         let device = &Device::Cpu;
         Ok(BTreeMap::from([
             (POINTS.to_string(), Tensor::from_vec(flat, (n, 3), device)?),
             (INTENSITY.to_string(), Tensor::from_vec(self.intensity.clone(), n, device)?),
             (DETAIL.to_string(), Tensor::from_vec(self.detail.clone(), n, device)?),
             (FOCAL.to_string(), Tensor::from_vec(vec![self.focal_px], 1, device)?),
+            (
+                KEYFRAMES.to_string(),
+                Tensor::from_vec(keyframes, (self.keyframes.len(), 12), device)?,
+            ),
         ]))
     }
 
@@ -133,19 +159,18 @@ impl SceneMap {
         tensors: &mut HashMap<String, Tensor>,
         origin: &Path,
     ) -> Result<Option<SceneMap>, Error> {
-        let parts = [POINTS, INTENSITY, DETAIL, FOCAL].map(|name| tensors.remove(name));
+        let parts = [POINTS, INTENSITY, DETAIL, FOCAL, KEYFRAMES].map(|name| tensors.remove(name));
         let stray = tensors.keys().find(|k| k.starts_with(TENSOR_PREFIX)).cloned();
         if let Some(name) = stray {
             return Err(Error::bad_file(origin, format!("unexpected map tensor {name}")));
         }
-        let [points, intensity, detail, focal] = parts;
-        let (points, intensity, detail, focal) = match (points, intensity, detail, focal) {
-            (None, None, None, None) => return Ok(None),
-            (Some(p), Some(i), Some(d), Some(f)) => (p, i, d, f),
-            _ => {
-                let message = "incomplete map: needs points, intensity, detail and focal_px";
-                return Err(Error::bad_file(origin, message));
-            }
+        if parts.iter().all(Option::is_none) {
+            return Ok(None);
+        }
+        let [Some(points), Some(intensity), Some(detail), Some(focal), Some(keyframes)] = parts
+        else {
+            let message = "incomplete map: needs points, intensity, detail, focal_px and keyframes";
+            return Err(Error::bad_file(origin, message));
         };
         let bad = |what: String| Error::bad_file(origin, what);
         let n = points.dims().first().copied().unwrap_or(0);
@@ -166,6 +191,15 @@ impl SceneMap {
             return Err(bad("map.focal_px must be one f32".into()));
         }
         let focal_px = focal.to_vec1::<f32>()?[0];
+        let count = keyframes.dims().first().copied().unwrap_or(0);
+        if keyframes.dims() != [count, 12] || keyframes.dtype() != DType::F32 {
+            return Err(bad("map.keyframes must be f32 [K, 12]".into()));
+        }
+        let keyframes = keyframes
+            .to_vec2::<f32>()?
+            .iter()
+            .map(|k| keyframe_pose(k, origin))
+            .collect::<Result<Vec<_>, _>>()?;
         let points: Vec<[f32; 3]> =
             points.to_vec2::<f32>()?.into_iter().map(|p| [p[0], p[1], p[2]]).collect();
         let finite = points.iter().flatten().all(|v| v.is_finite());
@@ -177,6 +211,7 @@ impl SceneMap {
             intensity: intensity.to_vec1::<u8>()?,
             detail: detail.to_vec1::<u8>()?,
             focal_px,
+            keyframes,
         }))
     }
 
@@ -187,6 +222,48 @@ impl SceneMap {
         tensors.retain(|name, _| name.starts_with(TENSOR_PREFIX));
         SceneMap::take_from(&mut tensors, origin)
     }
+}
+
+fn world_to_camera(pose: &nalgebra::Isometry3<f64>) -> WorldToCamera {
+    let inverse = pose.inverse();
+    WorldToCamera {
+        rotation: inverse.rotation.to_rotation_matrix().into_inner(),
+        translation: inverse.translation.vector,
+    }
+}
+
+/// A keyframe as stored: rotation rows, then translation.
+fn keyframe_values(pose: &WorldToCamera) -> [f32; 12] {
+    let (r, t) = (pose.rotation, pose.translation);
+    [
+        r[(0, 0)],
+        r[(0, 1)],
+        r[(0, 2)],
+        r[(1, 0)],
+        r[(1, 1)],
+        r[(1, 2)],
+        r[(2, 0)],
+        r[(2, 1)],
+        r[(2, 2)],
+        t.x,
+        t.y,
+        t.z,
+    ]
+    .map(|v| v as f32)
+}
+
+/// A stored keyframe (rotation rows, then translation), checked to be a rotation.
+fn keyframe_pose(values: &[f32], origin: &Path) -> Result<WorldToCamera, Error> {
+    let v: Vec<f64> = values.iter().map(|&x| f64::from(x)).collect();
+    let rotation = nalgebra::Matrix3::new(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8]);
+    let translation = nalgebra::Vector3::new(v[9], v[10], v[11]);
+    let orthonormal = (rotation * rotation.transpose() - nalgebra::Matrix3::identity()).norm()
+        < 1e-3
+        && rotation.determinant() > 0.0;
+    if !(orthonormal && translation.iter().all(|t| t.is_finite())) {
+        return Err(Error::bad_file(origin, "map.keyframes holds a pose that is not rigid"));
+    }
+    Ok(WorldToCamera { rotation, translation })
 }
 
 /// One frame's candidate points: the strongest-gradient pixel of each 4x4 block at half
