@@ -31,8 +31,8 @@ pub struct LocalizeOptions {
     /// Largest median predicted sigma (metres) of the inliers for a pose to be trusted.
     pub max_inlier_sigma_m: f64,
     /// Alignment against the scene's map, for scenes that have one. With a map, its
-    /// `min_correlation` is the verdict (the solver's own checks are then not used: the
-    /// map's evidence is stronger than the network's uncertainty).
+    /// thresholds are the verdict (the solver's own checks are then not used: the map's
+    /// evidence is stronger than the network's uncertainty).
     pub alignment: AlignmentOptions,
 }
 
@@ -58,6 +58,8 @@ pub struct SceneModel<'a> {
 pub struct AlignmentCheck {
     /// See [`crate::scene_map::Alignment::correlation`].
     pub correlation: f64,
+    /// The threshold it had to reach (higher for a pose far from the solver's).
+    pub required: f64,
     /// Map points visible at the aligned pose.
     pub points: usize,
     /// Where the alignment that is reported started.
@@ -255,19 +257,20 @@ pub fn check_with_map(
     let candidate = estimate.candidate;
     estimate.pose = None;
     let image = GrayImage::from_rgb(rgb);
-    let required = options.alignment.min_correlation;
     let from_solver = candidate
         .and_then(|start| align(map, &image, intrinsics, &start, &options.alignment))
         .map(|a| (a, AlignmentStart::Solver));
     let aligned = match from_solver {
-        Some((a, _)) if a.correlation >= required => from_solver,
+        Some((a, _)) if a.trusted() => from_solver,
         _ => {
             let searched = relocalize(map, &image, intrinsics, &options.alignment)
                 .map(|a| (a, AlignmentStart::Keyframes));
-            [from_solver, searched]
-                .into_iter()
-                .flatten()
-                .max_by(|a, b| a.0.correlation.total_cmp(&b.0.correlation))
+            // A trusted one if either is, else the better match (for the report).
+            [from_solver, searched].into_iter().flatten().max_by(|a, b| {
+                (a.0.trusted(), a.0.correlation)
+                    .partial_cmp(&(b.0.trusted(), b.0.correlation))
+                    .unwrap_or(std::cmp::Ordering::Equal)
+            })
         }
     };
     let Some((aligned, start)) = aligned else {
@@ -279,13 +282,17 @@ pub fn check_with_map(
     let centre = |p: &WorldToCamera| -(p.rotation.transpose() * p.translation);
     let check = AlignmentCheck {
         correlation: aligned.correlation,
+        required: aligned.required,
         points: aligned.points,
         start,
         shift_m: candidate.map(|c| (centre(&aligned.pose) - centre(&c)).norm()),
     };
-    estimate.verdict = if check.correlation < required {
+    estimate.verdict = if !aligned.trusted() {
         Verdict::NotLocalized {
-            reason: NotLocalizedReason::ImageMismatch { correlation: check.correlation, required },
+            reason: NotLocalizedReason::ImageMismatch {
+                correlation: check.correlation,
+                required: check.required,
+            },
         }
     } else {
         estimate.pose = Some(CameraPose::from_world_to_camera(&aligned.pose));

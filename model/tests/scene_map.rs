@@ -91,7 +91,7 @@ fn alignment_brings_a_rough_pose_to_the_truth() {
     // Frames the map did not sample (it takes every second one), from rough starts: each
     // comes to within a centimetre, and its detail correlates clearly with the map's (a
     // wrong pose gives about 0; this small capture's map is sparser than a real one's, so
-    // the correlations sit below the verdict's threshold, see `the_map_decides_the_verdict`).
+    // its correlations run lower; the verdict is tested in `the_map_decides_the_verdict`).
     let required = 0.2;
     let (mut tried, mut correlated) = (0, 0);
     for frame in frames.iter().skip(1).step_by(10) {

@@ -32,10 +32,16 @@ pub struct AlignmentOptions {
     pub search_deg: f64,
     pub search_step_deg: f64,
     /// Descents tried from the best turns of the search (each at least 3 steps from the
-    /// others), best first, until one reaches `min_correlation`.
+    /// others), best first, until one is trusted.
     pub starts: usize,
-    /// The verdict's threshold on [`Alignment::correlation`].
+    /// The verdict's threshold on [`Alignment::correlation`] for a pose within `near_m` of
+    /// the start: the solver's pose corroborates it.
     pub min_correlation: f64,
+    /// The threshold for a pose farther from the start, or found from the keyframes: the
+    /// image alone has to carry it (a view of one repetitive texture can fit a wrong pose
+    /// at 0.38, docs/scene-map.md).
+    pub min_correlation_far: f64,
+    pub near_m: f64,
 }
 
 impl Default for AlignmentOptions {
@@ -47,7 +53,9 @@ impl Default for AlignmentOptions {
             search_deg: 14.0,
             search_step_deg: 2.0,
             starts: 6,
-            min_correlation: 0.4,
+            min_correlation: 0.25,
+            min_correlation_far: 0.4,
+            near_m: 0.5,
         }
     }
 }
@@ -60,11 +68,20 @@ pub struct Alignment {
     /// the view: the normalized correlation of the visible points' detail with the image's
     /// in each of 4 x 4 regions, the lower quartile over regions. Near 0 when the pose is
     /// off by more than a pixel or two in some part of the view (a pose that fits one wall
-    /// but not the rest), mostly above 0.4 when it is right (docs/scene-map.md).
+    /// but not the rest), mostly above 0.25 when it is right (docs/scene-map.md).
     pub correlation: f64,
+    /// The threshold that applies to this alignment (near its start or not).
+    pub required: f64,
     /// Visible map points at the finest level.
     pub points: usize,
     pub iterations: usize,
+}
+
+impl Alignment {
+    /// Whether the verdict trusts this pose.
+    pub fn trusted(&self) -> bool {
+        self.correlation >= self.required
+    }
 }
 
 /// One pyramid level: image, its gradients and intrinsics.
@@ -394,7 +411,7 @@ pub fn align(
         keep: options.starts,
     };
     let turns = search_turns(map, &levels[coarsest], start, &search, min_points(options, coarsest));
-    descend_from(map, &levels, turns.into_iter().map(|(_, turn)| turn), options)
+    descend_from(map, &levels, turns.into_iter().map(|(_, turn)| turn), Some(start), options)
 }
 
 /// Aligns `image` to `map` without a start: the search around every keyframe of the map,
@@ -424,21 +441,28 @@ pub fn relocalize(
     // Best first; the sort is stable, so ties keep keyframe order.
     turns.sort_by(|a, b| b.0.total_cmp(&a.0));
     let starts = turns.into_iter().take(options.starts.max(1)).map(|(_, turn)| turn);
-    descend_from(map, &levels, starts, options)
+    descend_from(map, &levels, starts, None, options)
 }
 
-/// Descents from `starts` in order until one is trusted; else the best of them.
+/// Descents from `starts` in order until one is trusted; else the best of them. `origin`:
+/// the pose the search started from, if it was a solver's (see
+/// [`AlignmentOptions::min_correlation`]).
 fn descend_from(
     map: &SceneMap,
     levels: &[Level],
     starts: impl Iterator<Item = WorldToCamera>,
+    origin: Option<&WorldToCamera>,
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
+    let centre = |p: &WorldToCamera| -(p.rotation.transpose() * p.translation);
     let mut best: Option<Alignment> = None;
     for turn in starts {
-        let Some(aligned) = descend(map, levels, turn, options) else { continue };
-        let trusted = aligned.correlation >= options.min_correlation;
-        if best.is_none_or(|b| aligned.correlation > b.correlation) {
+        let Some(mut aligned) = descend(map, levels, turn, options) else { continue };
+        let near =
+            origin.is_some_and(|o| (centre(&aligned.pose) - centre(o)).norm() <= options.near_m);
+        aligned.required = if near { options.min_correlation } else { options.min_correlation_far };
+        let trusted = aligned.trusted();
+        if best.is_none_or(|b| !b.trusted() && (trusted || aligned.correlation > b.correlation)) {
             best = Some(aligned);
         }
         if trusted {
@@ -504,6 +528,8 @@ fn descend(
     (finest.points >= options.min_points).then(|| Alignment {
         pose,
         correlation: region_correlation(map, &levels[0].image, &finest.visible),
+        // Set by the caller, which knows where the descent started from.
+        required: options.min_correlation_far,
         points: finest.points,
         iterations,
     })

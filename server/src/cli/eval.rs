@@ -36,8 +36,8 @@ pub struct EvalArgs {
     /// Smallest share of cells that must be inliers (default: the service's).
     #[arg(long)]
     min_inlier_ratio: Option<f64>,
-    /// Smallest brightness correlation of the scene map with the image at the aligned pose
-    /// (default: the service's).
+    /// Smallest correlation of the scene map's detail with the image at the aligned pose,
+    /// near the solver's pose or not (default: the service's, 0.25 near and 0.4 far).
     #[arg(long)]
     min_correlation: Option<f64>,
     /// Ignore the scene's photometric map: report the solver's poses under its own checks.
@@ -64,8 +64,10 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     options.max_inlier_sigma_m = args.max_inlier_sigma.unwrap_or(options.max_inlier_sigma_m);
     options.ransac.min_inlier_ratio =
         args.min_inlier_ratio.unwrap_or(options.ransac.min_inlier_ratio);
-    options.alignment.min_correlation =
-        args.min_correlation.unwrap_or(options.alignment.min_correlation);
+    if let Some(required) = args.min_correlation {
+        options.alignment.min_correlation = required;
+        options.alignment.min_correlation_far = required;
+    }
     let mut localized = 0;
     let model = SceneModel { net: &net, map: map.as_ref() };
     let evaluation = evaluate(&model, &frames, &options, &args.within, |_, result| {
