@@ -39,7 +39,7 @@ pub struct AlignmentOptions {
     pub min_correlation: f64,
     /// The threshold for a pose farther from the start, or found from the keyframes: the
     /// image alone has to carry it (a view of one repetitive texture can fit a wrong pose
-    /// at 0.38, docs/scene-map.md).
+    /// at 0.4, docs/scene-map.md).
     pub min_correlation_far: f64,
     pub near_m: f64,
 }
@@ -49,12 +49,12 @@ impl Default for AlignmentOptions {
         AlignmentOptions {
             levels: 3,
             iterations: 20,
-            min_points: 300,
+            min_points: 1000,
             search_deg: 14.0,
             search_step_deg: 2.0,
             starts: 6,
             min_correlation: 0.25,
-            min_correlation_far: 0.4,
+            min_correlation_far: 0.45,
             near_m: 0.5,
         }
     }

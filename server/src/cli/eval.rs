@@ -37,7 +37,7 @@ pub struct EvalArgs {
     #[arg(long)]
     min_inlier_ratio: Option<f64>,
     /// Smallest correlation of the scene map's detail with the image at the aligned pose,
-    /// near the solver's pose or not (default: the service's, 0.25 near and 0.4 far).
+    /// near the solver's pose or not (default: the service's, 0.25 near and 0.45 far).
     #[arg(long)]
     min_correlation: Option<f64>,
     /// Ignore the scene's photometric map: report the solver's poses under its own checks.
