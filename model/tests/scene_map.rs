@@ -6,6 +6,7 @@ use std::path::PathBuf;
 
 use candle_core::{DType, Device};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use ofvl_model::camera::Intrinsics;
 use ofvl_model::dataset::{Dataset, Frame, Split};
 use ofvl_model::localize::{CellPrediction, LocalizeOptions, check_with_map, solve};
 use ofvl_model::net::{MultiSceneNet, NetConfig, export};
@@ -80,6 +81,25 @@ fn a_map_survives_its_blob() {
     assert!(error.contains("incomplete map"), "{error}");
     let refused = export::load((&shared, origin), &[("room", &bytes, origin)], &Device::Cpu);
     assert!(refused.is_err());
+}
+
+#[test]
+fn images_too_small_or_maps_too_sparse_give_no_alignment() {
+    let map = SceneMap {
+        points: vec![[0.0, 0.0, 2.0], [0.1, 0.0, 2.0], [0.0, 0.1, 2.0]],
+        intensity: vec![10, 200, 90],
+        detail: vec![128, 200, 60],
+        focal_px: 262.5,
+        keyframes: vec![WorldToCamera::default()],
+    };
+    let k = Intrinsics { fx: 525.0, fy: 525.0, cx: 320.0, cy: 240.0 };
+    let options = AlignmentOptions::default();
+    let start = WorldToCamera::default();
+    for (width, height) in [(1, 1), (4, 3), (640, 480)] {
+        let image = GrayImage { width, height, data: vec![0.5; width * height] };
+        assert!(align(&map, &image, &k, &start, &options).is_none(), "{width}x{height}");
+        assert!(relocalize(&map, &image, &k, &options).is_none(), "{width}x{height}");
+    }
 }
 
 #[test]

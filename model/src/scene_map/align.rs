@@ -103,11 +103,16 @@ fn resized(k: &Intrinsics, scale: f64) -> Intrinsics {
     }
 }
 
+/// The query's pyramid at the map's scale; empty for an image too small to align (under 16
+/// pixels a side at that scale).
 fn pyramid(image: &GrayImage, k: &Intrinsics, focal_px: f64, levels: usize) -> Vec<Level> {
     let scale = focal_px / k.fx;
     let (mut image, mut k) =
         if scale < 0.95 { (image.shrunk(scale), resized(k, scale)) } else { (image.clone(), *k) };
     let mut out = Vec::with_capacity(levels);
+    if image.width < 16 || image.height < 16 {
+        return out;
+    }
     for level in 0..levels {
         if level > 0 {
             if image.width < 16 || image.height < 16 {
@@ -403,7 +408,7 @@ pub fn align(
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
     let levels = pyramid(image, k, f64::from(map.focal_px), options.levels.max(1));
-    let coarsest = levels.len() - 1;
+    let coarsest = levels.len().checked_sub(1)?;
     let search = Search {
         reach_deg: options.search_deg,
         step_deg: options.search_step_deg,
@@ -424,7 +429,7 @@ pub fn relocalize(
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
     let levels = pyramid(image, k, f64::from(map.focal_px), options.levels.max(1));
-    let coarsest = levels.len() - 1;
+    let coarsest = levels.len().checked_sub(1)?;
     let min_points = min_points(options, coarsest);
     // A narrower, sparser search per keyframe than around a solver's pose: there are many.
     let search = Search {
