@@ -17,7 +17,7 @@ use crate::net::InferenceNet;
 use crate::pose::metrics::{PoseError, Summary, Threshold, median, pose_error, summarize};
 use crate::pose::{
     CameraPose, Correspondences, NotLocalizedReason, PoseEstimate, RansacOptions, Verdict,
-    WorldToCamera, solve_pose,
+    solve_pose,
 };
 use crate::scene_map::{AlignmentOptions, GrayImage, SceneMap, align, relocalize};
 
@@ -267,9 +267,8 @@ pub fn check_with_map(
                 .map(|a| (a, AlignmentStart::Keyframes));
             // A trusted one if either is, else the better match (for the report).
             [from_solver, searched].into_iter().flatten().max_by(|a, b| {
-                (a.0.trusted(), a.0.correlation)
-                    .partial_cmp(&(b.0.trusted(), b.0.correlation))
-                    .unwrap_or(std::cmp::Ordering::Equal)
+                let by_trust = a.0.trusted().cmp(&b.0.trusted());
+                by_trust.then(a.0.correlation.total_cmp(&b.0.correlation))
             })
         }
     };
@@ -279,13 +278,12 @@ pub fn check_with_map(
         };
         return None;
     };
-    let centre = |p: &WorldToCamera| -(p.rotation.transpose() * p.translation);
     let check = AlignmentCheck {
         correlation: aligned.correlation,
         required: aligned.required,
         points: aligned.points,
         start,
-        shift_m: candidate.map(|c| (centre(&aligned.pose) - centre(&c)).norm()),
+        shift_m: candidate.map(|c| (aligned.pose.centre() - c.centre()).norm()),
     };
     estimate.verdict = if !aligned.trusted() {
         Verdict::NotLocalized {

@@ -11,7 +11,7 @@ use ofvl_model::dataset::{Dataset, Frame, Split};
 use ofvl_model::localize::{CellPrediction, LocalizeOptions, check_with_map, solve};
 use ofvl_model::net::{MultiSceneNet, NetConfig, export};
 use ofvl_model::pose::metrics::pose_error;
-use ofvl_model::pose::{NotLocalizedReason, Verdict, WorldToCamera};
+use ofvl_model::pose::{CameraPose, NotLocalizedReason, Verdict, WorldToCamera};
 use ofvl_model::scene_map::{AlignmentOptions, GrayImage, MapOptions, SceneMap, align, relocalize};
 use ofvl_model::synth::{SynthConfig, write_dataset};
 use tempfile::TempDir;
@@ -28,17 +28,8 @@ fn train_frames(scene: &PathBuf) -> Vec<Frame> {
     Dataset::open(scene, Split::Train).unwrap().frames
 }
 
-fn world_to_camera(pose: &Isometry3<f64>) -> WorldToCamera {
-    let inverse = pose.inverse();
-    WorldToCamera {
-        rotation: inverse.rotation.to_rotation_matrix().into_inner(),
-        translation: inverse.translation.vector,
-    }
-}
-
 fn camera_to_world(motion: &WorldToCamera) -> Isometry3<f64> {
-    let rotation = UnitQuaternion::from_matrix(&motion.rotation);
-    Isometry3::from_parts(Translation3::from(motion.translation), rotation).inverse()
+    CameraPose::from_world_to_camera(motion).isometry()
 }
 
 /// `pose` moved by `shift_m` along a fixed direction and turned by `turn_deg` about a fixed
@@ -116,7 +107,7 @@ fn alignment_brings_a_rough_pose_to_the_truth() {
     let (mut tried, mut correlated) = (0, 0);
     for frame in frames.iter().skip(1).step_by(10) {
         let image = GrayImage::from_rgb(&frame.load_color().unwrap());
-        let start = world_to_camera(&perturbed(&frame.pose, 0.05, 2.0));
+        let start = WorldToCamera::from_camera_to_world(&perturbed(&frame.pose, 0.05, 2.0));
         let aligned = align(&map, &image, &frame.intrinsics, &start, &options).unwrap();
         let error = pose_error(&camera_to_world(&aligned.pose), &frame.pose);
         assert!(

@@ -18,7 +18,7 @@ mod vectorised;
 
 use std::time::Instant;
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Isometry3, Matrix3, Rotation3, Vector3, Vector6};
 
 pub use estimate::{
     CameraPose, ErrorStats, NotLocalizedReason, PoseEstimate, PoseStd, Timing, Verdict,
@@ -39,6 +39,31 @@ pub struct WorldToCamera {
 impl Default for WorldToCamera {
     fn default() -> Self {
         WorldToCamera { rotation: Matrix3::identity(), translation: Vector3::zeros() }
+    }
+}
+
+impl WorldToCamera {
+    /// The motion of a camera-to-world pose.
+    pub fn from_camera_to_world(pose: &Isometry3<f64>) -> WorldToCamera {
+        let inverse = pose.inverse();
+        WorldToCamera {
+            rotation: inverse.rotation.to_rotation_matrix().into_inner(),
+            translation: inverse.translation.vector,
+        }
+    }
+
+    /// The camera centre in world coordinates.
+    pub fn centre(&self) -> Vector3<f64> {
+        -(self.rotation.transpose() * self.translation)
+    }
+
+    /// Applies a left perturbation `(w, dt)` in the camera frame.
+    pub fn retract(&self, step: &Vector6<f64>) -> WorldToCamera {
+        let turn = Rotation3::new(Vector3::new(step[0], step[1], step[2]));
+        WorldToCamera {
+            rotation: turn * self.rotation,
+            translation: turn * self.translation + Vector3::new(step[3], step[4], step[5]),
+        }
     }
 }
 

@@ -6,7 +6,7 @@
 //! correspondences and the chunk sums are added in order, so the result does not depend on
 //! whether the chunks ran in parallel.
 
-use nalgebra::{Matrix6, Rotation3, Vector3, Vector6};
+use nalgebra::{Matrix6, Vector6};
 use rayon::prelude::*;
 
 use super::input::{Motion, Points};
@@ -109,17 +109,6 @@ pub(crate) fn pose_std(points: &Points, pose: &WorldToCamera) -> Option<(f64, f6
     };
     let (rotation, position) = (worst(0), worst(3));
     (rotation.is_finite() && position.is_finite()).then_some((rotation, position))
-}
-
-impl WorldToCamera {
-    /// Applies a left perturbation `(w, dt)` in the camera frame.
-    fn retract(&self, step: &Vector6<f64>) -> WorldToCamera {
-        let turn = Rotation3::new(Vector3::new(step[0], step[1], step[2]));
-        WorldToCamera {
-            rotation: turn * self.rotation,
-            translation: turn * self.translation + Vector3::new(step[3], step[4], step[5]),
-        }
-    }
 }
 
 /// Gauss-Newton normal equations `H = sum w J^T J`, `g = sum w J^T r` and the robust cost.

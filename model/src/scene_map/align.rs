@@ -4,7 +4,7 @@
 //! pyramid, coarse to fine; each step's visible points are those nearest the camera in
 //! their 4-pixel bin (a z-buffer), so surfaces behind others do not pull.
 
-use nalgebra::{Matrix3, Rotation3, SMatrix, SVector, Vector3};
+use nalgebra::{SMatrix, SVector, Vector3, Vector6};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -74,7 +74,6 @@ pub struct Alignment {
     pub required: f64,
     /// Visible map points at the finest level.
     pub points: usize,
-    pub iterations: usize,
 }
 
 impl Alignment {
@@ -330,11 +329,10 @@ fn median_abs_residual(pairs: &[(f64, f64)], (gain, offset): (f64, f64)) -> f64 
     crate::pose::metrics::median(&mut r)
 }
 
+/// The pose after a step's motion part ([translation, rotation] here, [rotation,
+/// translation] for [`WorldToCamera::retract`]).
 fn updated(pose: &WorldToCamera, step: &Vec8) -> WorldToCamera {
-    let rotation = Rotation3::new(Vector3::new(step[3], step[4], step[5])).into_inner();
-    let translation = Vector3::new(step[0], step[1], step[2]);
-    let r: Matrix3<f64> = rotation * pose.rotation;
-    WorldToCamera { rotation: r, translation: rotation * pose.translation + translation }
+    pose.retract(&Vector6::new(step[3], step[4], step[5], step[0], step[1], step[2]))
 }
 
 /// A grid of camera turns to score.
@@ -367,11 +365,7 @@ fn search_turns(
     let grid: Vec<(i64, i64)> =
         (-steps..=steps).flat_map(|i| (-steps..=steps).map(move |j| (i, j))).collect();
     let turned = |&(i, j): &(i64, i64)| {
-        let turn = Rotation3::new(Vector3::new(i as f64 * step, j as f64 * step, 0.0));
-        WorldToCamera {
-            rotation: turn.matrix() * pose.rotation,
-            translation: turn * pose.translation,
-        }
+        pose.retract(&Vector6::new(i as f64 * step, j as f64 * step, 0.0, 0.0, 0.0, 0.0))
     };
     let mut scored: Vec<(f64, usize)> = grid
         .par_iter()
@@ -459,12 +453,11 @@ fn descend_from(
     origin: Option<&WorldToCamera>,
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
-    let centre = |p: &WorldToCamera| -(p.rotation.transpose() * p.translation);
     let mut best: Option<Alignment> = None;
     for turn in starts {
         let Some(mut aligned) = descend(map, levels, turn, options) else { continue };
         let near =
-            origin.is_some_and(|o| (centre(&aligned.pose) - centre(o)).norm() <= options.near_m);
+            origin.is_some_and(|o| (aligned.pose.centre() - o.centre()).norm() <= options.near_m);
         aligned.required = if near { options.min_correlation } else { options.min_correlation_far };
         let trusted = aligned.trusted();
         if best.is_none_or(|b| !b.trusted() && (trusted || aligned.correlation > b.correlation)) {
@@ -489,7 +482,6 @@ fn descend(
     mut pose: WorldToCamera,
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
-    let mut iterations = 0;
     for (depth, level) in levels.iter().enumerate().rev() {
         let min_points = min_points(options, depth);
         let probe = evaluate(map, level, &pose, (1.0, 0.0), None, 1);
@@ -501,7 +493,6 @@ fn descend(
         let mut current = evaluate(map, level, &pose, brightness, Some(huber), 1);
         let mut damping = 1e-3;
         for _ in 0..options.iterations {
-            iterations += 1;
             let n = current.points.max(1) as f64;
             let mut system = current.hessian;
             for i in 0..8 {
@@ -536,6 +527,5 @@ fn descend(
         // Set by the caller, which knows where the descent started from.
         required: options.min_correlation_far,
         points: finest.points,
-        iterations,
     })
 }

@@ -109,7 +109,12 @@ impl SceneMap {
         let keyframes = frames
             .iter()
             .step_by(keyframe_step)
-            .map(|f| keyframe_pose(&keyframe_values(&world_to_camera(&f.pose)), Path::new("")))
+            .map(|f| {
+                keyframe_pose(
+                    &keyframe_values(&WorldToCamera::from_camera_to_world(&f.pose)),
+                    Path::new(""),
+                )
+            })
             .collect::<Result<_, _>>()?;
         let mut voxel = options.voxel_m;
         loop {
@@ -221,14 +226,6 @@ impl SceneMap {
             .map_err(|e| Error::bad_file(origin, format!("unreadable tensors: {e}")))?;
         tensors.retain(|name, _| name.starts_with(TENSOR_PREFIX));
         SceneMap::take_from(&mut tensors, origin)
-    }
-}
-
-fn world_to_camera(pose: &nalgebra::Isometry3<f64>) -> WorldToCamera {
-    let inverse = pose.inverse();
-    WorldToCamera {
-        rotation: inverse.rotation.to_rotation_matrix().into_inner(),
-        translation: inverse.translation.vector,
     }
 }
 
