@@ -19,7 +19,7 @@ use crate::pose::{
     CameraPose, Correspondences, NotLocalizedReason, PoseEstimate, RansacOptions, Verdict,
     solve_pose,
 };
-use crate::scene_map::{AlignmentOptions, GrayImage, SceneMap, align, relocalize};
+use crate::scene_map::{AlignmentOptions, GrayImage, Query, SceneMap, align, relocalize};
 
 /// How a frame is localized from the network's output. The RANSAC defaults suit a dense grid
 /// of network predictions: a higher inlier ratio than for generic correspondence sets, and a
@@ -256,14 +256,17 @@ pub fn check_with_map(
 ) -> Option<AlignmentCheck> {
     let candidate = estimate.candidate;
     estimate.pose = None;
-    let image = GrayImage::from_rgb(rgb);
+    let query = Query::new(map, &GrayImage::from_rgb(rgb), intrinsics, &options.alignment);
     let from_solver = candidate
-        .and_then(|start| align(map, &image, intrinsics, &start, &options.alignment))
+        .zip(query.as_ref())
+        .and_then(|(start, query)| align(map, query, &start, &options.alignment))
         .map(|a| (a, AlignmentStart::Solver));
     let aligned = match from_solver {
         Some((a, _)) if a.trusted() => from_solver,
         _ => {
-            let searched = relocalize(map, &image, intrinsics, &options.alignment)
+            let searched = query
+                .as_ref()
+                .and_then(|query| relocalize(map, query, &options.alignment))
                 .map(|a| (a, AlignmentStart::Keyframes));
             // A trusted one if either is, else the better match (for the report).
             [from_solver, searched].into_iter().flatten().max_by(|a, b| {

@@ -12,7 +12,9 @@ use ofvl_model::localize::{CellPrediction, LocalizeOptions, check_with_map, solv
 use ofvl_model::net::{MultiSceneNet, NetConfig, export};
 use ofvl_model::pose::metrics::pose_error;
 use ofvl_model::pose::{CameraPose, NotLocalizedReason, Verdict, WorldToCamera};
-use ofvl_model::scene_map::{AlignmentOptions, GrayImage, MapOptions, SceneMap, align, relocalize};
+use ofvl_model::scene_map::{
+    AlignmentOptions, GrayImage, MapOptions, Query, SceneMap, align, relocalize,
+};
 use ofvl_model::synth::{SynthConfig, write_dataset};
 use tempfile::TempDir;
 
@@ -88,8 +90,11 @@ fn images_too_small_or_maps_too_sparse_give_no_alignment() {
     let start = WorldToCamera::default();
     for (width, height) in [(1, 1), (4, 3), (640, 480)] {
         let image = GrayImage { width, height, data: vec![0.5; width * height] };
-        assert!(align(&map, &image, &k, &start, &options).is_none(), "{width}x{height}");
-        assert!(relocalize(&map, &image, &k, &options).is_none(), "{width}x{height}");
+        let query = Query::new(&map, &image, &k, &options);
+        let aligned = query.as_ref().and_then(|q| align(&map, q, &start, &options));
+        assert!(aligned.is_none(), "{width}x{height}");
+        let found = query.as_ref().and_then(|q| relocalize(&map, q, &options));
+        assert!(found.is_none(), "{width}x{height}");
     }
 }
 
@@ -107,8 +112,9 @@ fn alignment_brings_a_rough_pose_to_the_truth() {
     let (mut tried, mut correlated) = (0, 0);
     for frame in frames.iter().skip(1).step_by(10) {
         let image = GrayImage::from_rgb(&frame.load_color().unwrap());
+        let query = Query::new(&map, &image, &frame.intrinsics, &options).unwrap();
         let start = WorldToCamera::from_camera_to_world(&perturbed(&frame.pose, 0.05, 2.0));
-        let aligned = align(&map, &image, &frame.intrinsics, &start, &options).unwrap();
+        let aligned = align(&map, &query, &start, &options).unwrap();
         let error = pose_error(&camera_to_world(&aligned.pose), &frame.pose);
         assert!(
             error.translation_m < 0.01 && error.rotation_deg < 0.5,
@@ -131,7 +137,9 @@ fn a_frame_is_found_from_the_keyframes_alone() {
     // A frame between keyframes (they are every 2nd of 60), with no start pose at all.
     let frame = &frames[27];
     let image = GrayImage::from_rgb(&frame.load_color().unwrap());
-    let found = relocalize(&map, &image, &frame.intrinsics, &AlignmentOptions::default()).unwrap();
+    let options = AlignmentOptions::default();
+    let query = Query::new(&map, &image, &frame.intrinsics, &options).unwrap();
+    let found = relocalize(&map, &query, &options).unwrap();
     let error = pose_error(&camera_to_world(&found.pose), &frame.pose);
     assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
 }

@@ -126,6 +126,32 @@ fn pyramid(image: &GrayImage, k: &Intrinsics, focal_px: f64, levels: usize) -> V
     out
 }
 
+/// A query image prepared for alignment against one map: its pyramid at the map's scale and
+/// the finest level's detail, built once for every start that is tried.
+pub struct Query {
+    levels: Vec<Level>,
+    detail: GrayImage,
+}
+
+impl Query {
+    /// `None` for an image too small to align (under 16 pixels a side at the map's scale).
+    pub fn new(
+        map: &SceneMap,
+        image: &GrayImage,
+        k: &Intrinsics,
+        options: &AlignmentOptions,
+    ) -> Option<Query> {
+        let levels = pyramid(image, k, f64::from(map.focal_px), options.levels.max(1));
+        let detail = detail_image(&levels.first()?.image);
+        Some(Query { levels, detail })
+    }
+
+    fn coarsest(&self) -> (usize, &Level) {
+        let depth = self.levels.len() - 1;
+        (depth, &self.levels[depth])
+    }
+}
+
 /// Sums over the visible points at one pose.
 struct Sums {
     points: usize,
@@ -293,9 +319,8 @@ fn fit_brightness(pairs: &[(f64, f64)]) -> (f64, f64) {
 
 /// The lower quartile over image regions of the correlation between the visible map points'
 /// detail and the image's (regions with fewer than 30 points are left out).
-fn region_correlation(map: &SceneMap, image: &GrayImage, visible: &[(usize, f32, f32)]) -> f64 {
-    let detail = detail_image(image);
-    let (w, h) = (image.width as f32, image.height as f32);
+fn region_correlation(map: &SceneMap, detail: &GrayImage, visible: &[(usize, f32, f32)]) -> f64 {
+    let (w, h) = (detail.width as f32, detail.height as f32);
     let mut regions = vec![Vec::new(); REGIONS * REGIONS];
     for &(i, u, v) in visible {
         let expected = (f64::from(map.detail[i]) - 128.0) / 254.0;
@@ -391,39 +416,31 @@ fn search_turns(
     chosen.iter().map(|(score, cell)| (*score, turned(cell))).collect()
 }
 
-/// Aligns `image` (intrinsics `k`) to `map` starting at `start`: descents from the best
-/// turns of the search until one is trusted (or the best of them); `None` when too few map
-/// points are visible to judge.
+/// Aligns `query` to `map` starting at `start`: descents from the best turns of the search
+/// until one is trusted (or the best of them); `None` when too few map points are visible to
+/// judge.
 pub fn align(
     map: &SceneMap,
-    image: &GrayImage,
-    k: &Intrinsics,
+    query: &Query,
     start: &WorldToCamera,
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
-    let levels = pyramid(image, k, f64::from(map.focal_px), options.levels.max(1));
-    let coarsest = levels.len().checked_sub(1)?;
+    let (coarsest, level) = query.coarsest();
     let search = Search {
         reach_deg: options.search_deg,
         step_deg: options.search_step_deg,
         stride: 4,
         keep: options.starts,
     };
-    let turns = search_turns(map, &levels[coarsest], start, &search, min_points(options, coarsest));
-    descend_from(map, &levels, turns.into_iter().map(|(_, turn)| turn), Some(start), options)
+    let turns = search_turns(map, level, start, &search, min_points(options, coarsest));
+    descend_from(map, query, turns.into_iter().map(|(_, turn)| turn), Some(start), options)
 }
 
-/// Aligns `image` to `map` without a start: the search around every keyframe of the map,
+/// Aligns `query` to `map` without a start: the search around every keyframe of the map,
 /// then descents from the best turns of them all (as many as [`AlignmentOptions::starts`]).
 /// For a query whose solver pose does not align; `None` when no keyframe sees enough of it.
-pub fn relocalize(
-    map: &SceneMap,
-    image: &GrayImage,
-    k: &Intrinsics,
-    options: &AlignmentOptions,
-) -> Option<Alignment> {
-    let levels = pyramid(image, k, f64::from(map.focal_px), options.levels.max(1));
-    let coarsest = levels.len().checked_sub(1)?;
+pub fn relocalize(map: &SceneMap, query: &Query, options: &AlignmentOptions) -> Option<Alignment> {
+    let (coarsest, level) = query.coarsest();
     let min_points = min_points(options, coarsest);
     // A narrower, sparser search per keyframe than around a solver's pose: there are many.
     let search = Search {
@@ -435,12 +452,12 @@ pub fn relocalize(
     let mut turns: Vec<(f64, WorldToCamera)> = map
         .keyframes
         .iter()
-        .flat_map(|keyframe| search_turns(map, &levels[coarsest], keyframe, &search, min_points))
+        .flat_map(|keyframe| search_turns(map, level, keyframe, &search, min_points))
         .collect();
     // Best first; the sort is stable, so ties keep keyframe order.
     turns.sort_by(|a, b| b.0.total_cmp(&a.0));
     let starts = turns.into_iter().take(options.starts.max(1)).map(|(_, turn)| turn);
-    descend_from(map, &levels, starts, None, options)
+    descend_from(map, query, starts, None, options)
 }
 
 /// Descents from `starts` in order until one is trusted; else the best of them. `origin`:
@@ -448,14 +465,14 @@ pub fn relocalize(
 /// [`AlignmentOptions::min_correlation`]).
 fn descend_from(
     map: &SceneMap,
-    levels: &[Level],
+    query: &Query,
     starts: impl Iterator<Item = WorldToCamera>,
     origin: Option<&WorldToCamera>,
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
     let mut best: Option<Alignment> = None;
     for turn in starts {
-        let Some(mut aligned) = descend(map, levels, turn, options) else { continue };
+        let Some(mut aligned) = descend(map, query, turn, options) else { continue };
         let near =
             origin.is_some_and(|o| (aligned.pose.centre() - o.centre()).norm() <= options.near_m);
         aligned.required = if near { options.min_correlation } else { options.min_correlation_far };
@@ -478,10 +495,11 @@ fn min_points(options: &AlignmentOptions, depth: usize) -> usize {
 /// Levenberg-Marquardt from `pose`, coarse to fine.
 fn descend(
     map: &SceneMap,
-    levels: &[Level],
+    query: &Query,
     mut pose: WorldToCamera,
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
+    let levels = &query.levels;
     for (depth, level) in levels.iter().enumerate().rev() {
         let min_points = min_points(options, depth);
         let probe = evaluate(map, level, &pose, (1.0, 0.0), None, 1);
@@ -523,7 +541,7 @@ fn descend(
     let finest = evaluate(map, &levels[0], &pose, (1.0, 0.0), None, 1);
     (finest.points >= options.min_points).then(|| Alignment {
         pose,
-        correlation: region_correlation(map, &levels[0].image, &finest.visible),
+        correlation: region_correlation(map, &query.detail, &finest.visible),
         // Set by the caller, which knows where the descent started from.
         required: options.min_correlation_far,
         points: finest.points,
