@@ -1,7 +1,7 @@
 //! From a query image to a camera pose: resize for the network, predict a scene coordinate
 //! and an uncertainty per cell, solve RANSAC-PnP on those correspondences, and, for a scene
 //! with a photometric map, align the image to the map from the solver's pose: the aligned
-//! pose is reported when the map's brightness agrees with the image there. Also the
+//! pose is reported when the map's detail agrees with the image there. Also the
 //! evaluation of a scene's test split, which runs exactly this path per frame.
 
 use std::time::Instant;

@@ -84,7 +84,7 @@ pub enum NotLocalizedReason {
     MapNotVisible {
         required: usize,
     },
-    /// At the aligned pose, the map's brightness does not agree with the image.
+    /// At the aligned pose, the map's detail does not agree with the image.
     ImageMismatch {
         correlation: f64,
         required: f64,
