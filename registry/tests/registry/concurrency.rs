@@ -3,7 +3,7 @@
 
 use std::collections::HashSet;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::Duration;
 
 use ofvl_registry::{Error, JobState, NewJob, NewScene, Registry};
@@ -151,13 +151,18 @@ catalogue_test!(garbage_collection_races_registrations_safely, |env: Arc<Env>| a
         blob(1000, 2000)
     ));
     let stop = Arc::new(AtomicBool::new(false));
+    // Collector passes completed so far: a worker waits for a pass that began after its
+    // delete, so the collector surely runs between registrations however the threads are
+    // scheduled (left to chance, a fast machine finished the workers before any pass).
+    let passes = Arc::new(AtomicUsize::new(0));
     let collector = {
         let registry = Registry::new(env.reconnect().await, registry.blobs().clone());
-        let stop = stop.clone();
+        let (stop, passes) = (stop.clone(), passes.clone());
         tokio::spawn(async move {
             let mut deleted = 0;
             while !stop.load(Ordering::Relaxed) {
                 deleted += registry.collect_garbage(Duration::ZERO).await.unwrap().deleted.len();
+                passes.fetch_add(1, Ordering::SeqCst);
                 tokio::task::yield_now().await;
             }
             registry.catalogue().close().await;
@@ -168,6 +173,7 @@ catalogue_test!(garbage_collection_races_registrations_safely, |env: Arc<Env>| a
     for w in 0..3u64 {
         let registry = registry.clone();
         let base_id = base.id.clone();
+        let passes = passes.clone();
         tasks.push(tokio::spawn(async move {
             let scene = NewScene { id: None, name: format!("scene-{w}"), base_model_id: base_id };
             let eval = evaluation(0.1);
@@ -188,6 +194,15 @@ catalogue_test!(garbage_collection_races_registrations_safely, |env: Arc<Env>| a
                     .delete_scene_version(&first.scene_id, v.version - 1)
                     .await
                     .unwrap();
+                let seen = passes.load(Ordering::SeqCst);
+                let next_pass = async {
+                    while passes.load(Ordering::SeqCst) < seen + 2 {
+                        tokio::time::sleep(Duration::from_millis(1)).await;
+                    }
+                };
+                tokio::time::timeout(Duration::from_secs(30), next_pass)
+                    .await
+                    .expect("the collector keeps running");
             }
             first.scene_id
         }));
@@ -198,7 +213,7 @@ catalogue_test!(garbage_collection_races_registrations_safely, |env: Arc<Env>| a
     }
     stop.store(true, Ordering::Relaxed);
     let deleted = collector.await.unwrap();
-    assert!(deleted > 0, "the collector ran alongside");
+    assert!(deleted > 0, "the collector deleted the versions dropped between registrations");
     for scene_id in scenes {
         let (version, data) = registry.scene_blob(&scene_id, None).await.unwrap();
         assert_eq!(data.len(), 300);
