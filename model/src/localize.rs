@@ -16,8 +16,8 @@ use crate::dataset::{Augmentation, Frame, STRIDE, network_image};
 use crate::net::InferenceNet;
 use crate::pose::metrics::{PoseError, Summary, Threshold, median, pose_error, summarize};
 use crate::pose::{
-    CameraPose, Correspondences, NotLocalizedReason, PoseEstimate, RansacOptions, Verdict,
-    solve_pose,
+    CameraPose, Correspondences, HypothesisOptions, NotLocalizedReason, PoseEstimate,
+    RansacOptions, Verdict, ranked_hypotheses, solve_pose,
 };
 use crate::scene_map::{AlignmentOptions, GrayImage, Query, SceneMap, align, relocalize};
 
@@ -34,6 +34,9 @@ pub struct LocalizeOptions {
     /// thresholds are the verdict (the solver's own checks are then not used: the map's
     /// evidence is stronger than the network's uncertainty).
     pub alignment: AlignmentOptions,
+    /// The other poses the prediction supports, tried as alignment starts when the solver's
+    /// pose does not align (scenes with a map only).
+    pub hypotheses: HypothesisOptions,
 }
 
 impl Default for LocalizeOptions {
@@ -42,6 +45,7 @@ impl Default for LocalizeOptions {
             ransac: RansacOptions { min_inlier_ratio: 0.2, ..RansacOptions::default() },
             max_inlier_sigma_m: 0.15,
             alignment: AlignmentOptions::default(),
+            hypotheses: HypothesisOptions::default(),
         }
     }
 }
@@ -73,8 +77,10 @@ pub struct AlignmentCheck {
 pub enum AlignmentStart {
     /// The solver's best hypothesis.
     Solver,
-    /// The map's keyframes (the solver's pose did not align).
-    Keyframes,
+    /// The search from the other poses the network's coordinates support and from the
+    /// map's keyframes (the solver's pose did not align).
+    #[serde(alias = "keyframes")]
+    Search,
 }
 
 /// Where the time of one localization went, in milliseconds.
@@ -192,36 +198,62 @@ pub fn predict(
     Ok(cells)
 }
 
-/// Solves the camera pose from a prediction: cell (x, y) is the pixel (8x + 4, 8y + 4).
+/// The finite cells of a prediction as solver input: cell (x, y) is the pixel (8x + 4,
+/// 8y + 4).
+struct CellCorrespondences {
+    pixels: Vec<[f64; 2]>,
+    points: Vec<[f64; 3]>,
+    uncertainties: Vec<f64>,
+}
+
+impl CellCorrespondences {
+    fn new(prediction: &CellPrediction) -> CellCorrespondences {
+        let n = prediction.coords.len();
+        let mut cells = CellCorrespondences {
+            pixels: Vec::with_capacity(n),
+            points: Vec::with_capacity(n),
+            uncertainties: Vec::with_capacity(n),
+        };
+        let centre = |i: usize| (STRIDE * i + STRIDE / 2) as f64;
+        for (index, (point, sigma)) in prediction.coords.iter().zip(&prediction.sigma).enumerate() {
+            let point = point.map(f64::from);
+            let sigma = f64::from(*sigma);
+            if point.iter().all(|v| v.is_finite()) && sigma.is_finite() {
+                cells
+                    .pixels
+                    .push([centre(index % prediction.cols), centre(index / prediction.cols)]);
+                cells.points.push(point);
+                cells.uncertainties.push(sigma);
+            }
+        }
+        cells
+    }
+
+    fn borrow(&self) -> Correspondences<'_> {
+        Correspondences {
+            pixels: &self.pixels,
+            points: &self.points,
+            uncertainties: Some(&self.uncertainties),
+        }
+    }
+}
+
+/// Solves the camera pose from a prediction (see [`CellCorrespondences`]).
 pub fn solve(
     prediction: &CellPrediction,
     options: &LocalizeOptions,
 ) -> Result<PoseEstimate, Error> {
-    let n = prediction.coords.len();
-    let mut pixels = Vec::with_capacity(n);
-    let mut points = Vec::with_capacity(n);
-    let mut uncertainties = Vec::with_capacity(n);
-    let centre = |i: usize| (STRIDE * i + STRIDE / 2) as f64;
-    for (index, (point, sigma)) in prediction.coords.iter().zip(&prediction.sigma).enumerate() {
-        let point = point.map(f64::from);
-        let sigma = f64::from(*sigma);
-        if point.iter().all(|v| v.is_finite()) && sigma.is_finite() {
-            pixels.push([centre(index % prediction.cols), centre(index / prediction.cols)]);
-            points.push(point);
-            uncertainties.push(sigma);
-        }
-    }
-    let correspondences =
-        Correspondences { pixels: &pixels, points: &points, uncertainties: Some(&uncertainties) };
-    let mut estimate = solve_pose(&correspondences, &prediction.intrinsics, &options.ransac)?;
+    let cells = CellCorrespondences::new(prediction);
+    let (pixels, points, uncertainties) = (&cells.pixels, &cells.points, &cells.uncertainties);
+    let mut estimate = solve_pose(&cells.borrow(), &prediction.intrinsics, &options.ransac)?;
     if let Some(pose) = estimate.pose {
         let world_to_camera = pose.isometry().inverse();
         let threshold = options.ransac.inlier_threshold_px;
         let k = prediction.intrinsics;
         let mut inlier_sigmas: Vec<f64> = pixels
             .iter()
-            .zip(&points)
-            .zip(&uncertainties)
+            .zip(points)
+            .zip(uncertainties)
             .filter(|((pixel, point), _)| {
                 let p = world_to_camera * nalgebra::Point3::from(**point);
                 k.project(&p).is_some_and(|q| (q.x - pixel[0]).hypot(q.y - pixel[1]) <= threshold)
@@ -245,15 +277,16 @@ pub fn solve(
 
 /// Aligns the image to the map and replaces the verdict by the map's: the aligned pose when
 /// the map's detail agrees with the image, else not localized. The alignment starts from the
-/// solver's best hypothesis; when that does not align (or there is none), from the map's
-/// keyframes ([`relocalize`]).
+/// solver's best hypothesis; when that does not align (or there is none), from the other
+/// poses the prediction supports and the map's keyframes ([`relocalize`]).
 pub fn check_with_map(
     estimate: &mut PoseEstimate,
+    prediction: &CellPrediction,
     map: &SceneMap,
     rgb: &RgbImage,
     intrinsics: &Intrinsics,
     options: &LocalizeOptions,
-) -> Option<AlignmentCheck> {
+) -> Result<Option<AlignmentCheck>, Error> {
     let candidate = estimate.candidate;
     estimate.pose = None;
     let query = Query::new(map, &GrayImage::from_rgb(rgb), intrinsics, &options.alignment);
@@ -264,10 +297,19 @@ pub fn check_with_map(
     let aligned = match from_solver {
         Some((a, _)) if a.trusted() => from_solver,
         _ => {
-            let searched = query
-                .as_ref()
-                .and_then(|query| relocalize(map, query, &options.alignment))
-                .map(|a| (a, AlignmentStart::Keyframes));
+            let searched = match &query {
+                Some(query) => {
+                    let cells = CellCorrespondences::new(prediction);
+                    let hypotheses = ranked_hypotheses(
+                        &cells.borrow(),
+                        &prediction.intrinsics,
+                        &options.hypotheses,
+                    )?;
+                    relocalize(map, query, &hypotheses, &options.alignment)
+                }
+                None => None,
+            }
+            .map(|a| (a, AlignmentStart::Search));
             // A trusted one if either is, else the better match (for the report).
             [from_solver, searched].into_iter().flatten().max_by(|a, b| {
                 let by_trust = a.0.trusted().cmp(&b.0.trusted());
@@ -279,7 +321,7 @@ pub fn check_with_map(
         estimate.verdict = Verdict::NotLocalized {
             reason: NotLocalizedReason::MapNotVisible { required: options.alignment.min_points },
         };
-        return None;
+        return Ok(None);
     };
     let check = AlignmentCheck {
         correlation: aligned.correlation,
@@ -299,7 +341,7 @@ pub fn check_with_map(
         estimate.pose = Some(CameraPose::from_world_to_camera(&aligned.pose));
         Verdict::Localized
     };
-    Some(check)
+    Ok(Some(check))
 }
 
 /// Localizes one image taken with `intrinsics` (of the image as given, any size).
@@ -314,8 +356,10 @@ pub fn localize(
     let predicted = Instant::now();
     let mut estimate = solve(&prediction, options)?;
     let solved = Instant::now();
-    let alignment =
-        scene.map.and_then(|map| check_with_map(&mut estimate, map, rgb, intrinsics, options));
+    let alignment = match scene.map {
+        Some(map) => check_with_map(&mut estimate, &prediction, map, rgb, intrinsics, options)?,
+        None => None,
+    };
     let done = Instant::now();
     let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
     Ok(Localization {
@@ -367,9 +411,12 @@ pub fn evaluate(
         let rgb = frame.load_color()?;
         let prediction = predict(scene.net, &rgb, &frame.intrinsics)?;
         let mut estimate = solve(&prediction, options)?;
-        let alignment = scene
-            .map
-            .and_then(|map| check_with_map(&mut estimate, map, &rgb, &frame.intrinsics, options));
+        let alignment = match scene.map {
+            Some(map) => {
+                check_with_map(&mut estimate, &prediction, map, &rgb, &frame.intrinsics, options)?
+            }
+            None => None,
+        };
         let time_ms = started.elapsed().as_secs_f64() * 1e3;
         let result = FrameResult {
             frame: frame.color_path.display().to_string(),

@@ -8,7 +8,9 @@ use candle_core::{DType, Device};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use ofvl_model::camera::Intrinsics;
 use ofvl_model::dataset::{Dataset, Frame, Split};
-use ofvl_model::localize::{CellPrediction, LocalizeOptions, check_with_map, solve};
+use ofvl_model::localize::{
+    AlignmentStart, CellPrediction, LocalizeOptions, check_with_map, solve,
+};
 use ofvl_model::net::{MultiSceneNet, NetConfig, export};
 use ofvl_model::pose::metrics::pose_error;
 use ofvl_model::pose::{CameraPose, NotLocalizedReason, Verdict, WorldToCamera};
@@ -93,7 +95,7 @@ fn images_too_small_or_maps_too_sparse_give_no_alignment() {
         let query = Query::new(&map, &image, &k, &options);
         let aligned = query.as_ref().and_then(|q| align(&map, q, &start, &options));
         assert!(aligned.is_none(), "{width}x{height}");
-        let found = query.as_ref().and_then(|q| relocalize(&map, q, &options));
+        let found = query.as_ref().and_then(|q| relocalize(&map, q, &[], &options));
         assert!(found.is_none(), "{width}x{height}");
     }
 }
@@ -139,7 +141,7 @@ fn a_frame_is_found_from_the_keyframes_alone() {
     let image = GrayImage::from_rgb(&frame.load_color().unwrap());
     let options = AlignmentOptions::default();
     let query = Query::new(&map, &image, &frame.intrinsics, &options).unwrap();
-    let found = relocalize(&map, &query, &options).unwrap();
+    let found = relocalize(&map, &query, &[], &options).unwrap();
     let error = pose_error(&camera_to_world(&found.pose), &frame.pose);
     assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
 }
@@ -173,12 +175,15 @@ fn the_map_decides_the_verdict() {
     let rgb = frame.load_color().unwrap();
 
     // The solver doubts the coordinates; the map's evidence localizes the frame.
-    let mut estimate = solve(&doubted_prediction(frame), &options).unwrap();
+    let prediction = doubted_prediction(frame);
+    let mut estimate = solve(&prediction, &options).unwrap();
     assert!(matches!(
         estimate.verdict,
         Verdict::NotLocalized { reason: NotLocalizedReason::UncertainCoordinates { .. } }
     ));
-    let check = check_with_map(&mut estimate, &map, &rgb, &frame.intrinsics, &options).unwrap();
+    let check = check_with_map(&mut estimate, &prediction, &map, &rgb, &frame.intrinsics, &options)
+        .unwrap()
+        .unwrap();
     assert_eq!(estimate.verdict, Verdict::Localized, "{check:?}");
     let error = pose_error(&estimate.pose.unwrap().isometry(), &frame.pose);
     assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
@@ -186,8 +191,10 @@ fn the_map_decides_the_verdict() {
     // The same coordinates with another room's image: no pose.
     let other = &train_frames(&scenes[1])[15];
     let other_rgb = other.load_color().unwrap();
-    let mut estimate = solve(&doubted_prediction(frame), &options).unwrap();
-    let check = check_with_map(&mut estimate, &map, &other_rgb, &frame.intrinsics, &options);
+    let mut estimate = solve(&prediction, &options).unwrap();
+    let check =
+        check_with_map(&mut estimate, &prediction, &map, &other_rgb, &frame.intrinsics, &options)
+            .unwrap();
     assert!(estimate.pose.is_none(), "{check:?}");
     assert!(matches!(
         estimate.verdict,
@@ -196,4 +203,40 @@ fn the_map_decides_the_verdict() {
                 | NotLocalizedReason::MapNotVisible { .. }
         }
     ));
+}
+
+#[test]
+fn a_pose_the_solver_missed_is_found_among_the_other_hypotheses() {
+    let (_dir, scenes) = rooms();
+    let frames = train_frames(&scenes[0]);
+    // No keyframes: only the network's other hypotheses can lead the search to the truth.
+    let map = SceneMap {
+        keyframes: Vec::new(),
+        ..SceneMap::build(&frames, &MapOptions::default()).unwrap()
+    };
+    let options = LocalizeOptions::default();
+    let frame = &frames[15];
+    let rgb = frame.load_color().unwrap();
+    // The left 60 % of the columns predict coordinates a metre off, all consistently (one
+    // rigid shift): RANSAC's best pose follows them; the right 40 % are exact.
+    let mut prediction = doubted_prediction(frame);
+    prediction.sigma.fill(0.05);
+    let shifted_columns = prediction.cols * 3 / 5;
+    for (index, point) in prediction.coords.iter_mut().enumerate() {
+        if index % prediction.cols < shifted_columns {
+            point[0] += 1.0;
+        }
+    }
+    let mut estimate = solve(&prediction, &options).unwrap();
+    let solver = camera_to_world(&estimate.candidate.unwrap());
+    assert!(pose_error(&solver, &frame.pose).translation_m > 0.5, "the solver follows the shift");
+    let check = check_with_map(&mut estimate, &prediction, &map, &rgb, &frame.intrinsics, &options)
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        (estimate.verdict.clone(), check.start),
+        (Verdict::Localized, AlignmentStart::Search)
+    );
+    let error = pose_error(&estimate.pose.unwrap().isometry(), &frame.pose);
+    assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
 }

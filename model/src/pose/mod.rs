@@ -24,7 +24,7 @@ pub use estimate::{
     CameraPose, ErrorStats, NotLocalizedReason, PoseEstimate, PoseStd, Timing, Verdict,
 };
 pub use input::Correspondences;
-pub use options::{RansacOptions, RobustLoss};
+pub use options::{HypothesisOptions, RansacOptions, RobustLoss};
 
 use crate::Error;
 use crate::camera::Intrinsics;
@@ -125,6 +125,23 @@ pub fn solve_pose(
     let total = elapsed_ms(start);
     estimate.time_ms = Timing { ransac: ransac_ms, refinement: total - ransac_ms, total };
     Ok(estimate)
+}
+
+/// Alternative poses for a frame whose best RANSAC pose a later check refused (the scene
+/// map's): the best-supported distinct poses of many P3P hypotheses, most inliers first.
+/// Where the coordinates are off by decimetres in places, RANSAC's single best pose can be
+/// a metre off while a pose near the truth is among the next few dozen (docs/scene-map.md).
+pub fn ranked_hypotheses(
+    input: &Correspondences<'_>,
+    intrinsics: &Intrinsics,
+    options: &HypothesisOptions,
+) -> Result<Vec<WorldToCamera>, Error> {
+    let threshold = options.inlier_threshold_px;
+    if options.samples == 0 || !threshold.is_finite() || threshold <= 0.0 {
+        return Err(Error::InvalidInput(format!("bad hypothesis options {options:?}")));
+    }
+    let data = input::Prepared::new(input, intrinsics, true)?;
+    Ok(ransac::ranked_hypotheses(&data, options))
 }
 
 fn verdict(estimate: &PoseEstimate, options: &RansacOptions) -> Verdict {

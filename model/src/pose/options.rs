@@ -120,3 +120,43 @@ impl RobustLoss {
         }
     }
 }
+
+/// How many alternative poses [`super::ranked_hypotheses`] draws and keeps.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HypothesisOptions {
+    /// Minimal samples drawn (each gives up to four poses).
+    pub samples: usize,
+    /// Reprojection error (pixels) below which a correspondence supports a pose: looser than
+    /// RANSAC's, since these poses are only starts for a finer method.
+    pub inlier_threshold_px: f64,
+    /// Poses returned at most.
+    pub keep: usize,
+    /// Two poses closer than this (camera centres, metres, and rotation, degrees) count as
+    /// one: the better-supported one is kept.
+    pub distinct_m: f64,
+    pub distinct_deg: f64,
+    pub seed: u64,
+}
+
+impl Default for HypothesisOptions {
+    fn default() -> Self {
+        HypothesisOptions {
+            samples: 3000,
+            inlier_threshold_px: 16.0,
+            keep: 40,
+            distinct_m: 0.1,
+            distinct_deg: 3.0,
+            seed: 0,
+        }
+    }
+}
+
+impl HypothesisOptions {
+    /// Whether `a` and `b` are within `distinct_m` and `distinct_deg` of each other.
+    pub fn same_pose(&self, a: &super::WorldToCamera, b: &super::WorldToCamera) -> bool {
+        let cos = ((a.rotation * b.rotation.transpose()).trace() - 1.0) / 2.0;
+        (a.centre() - b.centre()).norm() <= self.distinct_m
+            && cos.clamp(-1.0, 1.0).acos().to_degrees() <= self.distinct_deg
+    }
+}

@@ -13,7 +13,7 @@
 use rayon::prelude::*;
 
 use super::input::{Points, Prepared};
-use super::options::RansacOptions;
+use super::options::{HypothesisOptions, RansacOptions};
 use super::{WorldToCamera, p3p, refine, vectorised};
 
 /// Correspondences in the pre-test that every surviving hypothesis must pass.
@@ -165,6 +165,47 @@ impl Context<'_> {
         let (cost, inliers) = points.msac(&pose, tau2);
         Some(Hypothesis { pose, cost, inliers, index })
     }
+}
+
+/// The `options.keep` best-supported distinct poses of `options.samples` hypotheses, most
+/// inliers first (ties by sample index, so the same on any thread count). Samples come from
+/// the sampler's growing pool, which ends at the less uncertain half of the correspondences.
+pub(crate) fn ranked_hypotheses(
+    data: &Prepared,
+    options: &HypothesisOptions,
+) -> Vec<WorldToCamera> {
+    let points = &data.points;
+    let n = points.len();
+    let growth = options.samples.saturating_mul(8).max(1);
+    let sampler = Sampler { n, order: data.order.as_deref(), growth };
+    let tau2 = options.inlier_threshold_px * options.inlier_threshold_px;
+    let mut scored: Vec<(usize, usize, WorldToCamera)> = (0..options.samples)
+        .into_par_iter()
+        .with_min_len(16)
+        .flat_map_iter(|index| {
+            let sample = sampler.draw(options.seed, index);
+            let bearings = sample.map(|k| points.bearing(k));
+            let world = sample.map(|k| points.world(k));
+            let solutions = p3p::solve(&bearings, &world);
+            let scored: Vec<_> = solutions
+                .as_slice()
+                .iter()
+                .map(|pose| (points.count_inliers(pose, tau2), index, *pose))
+                .collect();
+            scored
+        })
+        .collect();
+    scored.sort_by(|a, b| b.0.cmp(&a.0).then(a.1.cmp(&b.1)));
+    let mut kept: Vec<WorldToCamera> = Vec::with_capacity(options.keep);
+    for (_, _, pose) in scored {
+        if kept.len() >= options.keep {
+            break;
+        }
+        if kept.iter().all(|k| !options.same_pose(k, &pose)) {
+            kept.push(pose);
+        }
+    }
+    kept
 }
 
 /// The better of two hypotheses: lower cost, then lower index.

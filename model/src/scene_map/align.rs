@@ -37,6 +37,10 @@ pub struct AlignmentOptions {
     /// The verdict's threshold on [`Alignment::correlation`] for a pose within `near_m` of
     /// the start: the solver's pose corroborates it.
     pub min_correlation: f64,
+    /// The threshold for a pose within `near_m` of one of the network's other hypotheses
+    /// ([`relocalize`]): weaker evidence than the solver's best pose (one of dozens), so
+    /// a higher bar (a wrong pose near one scored 0.29, docs/scene-map.md).
+    pub min_correlation_hypothesis: f64,
     /// The threshold for a pose farther from the start, or found from the keyframes: the
     /// image alone has to carry it (a view of one repetitive texture can fit a wrong pose
     /// at 0.4, docs/scene-map.md).
@@ -54,6 +58,7 @@ impl Default for AlignmentOptions {
             search_step_deg: 2.0,
             starts: 6,
             min_correlation: 0.25,
+            min_correlation_hypothesis: 0.35,
             min_correlation_far: 0.45,
             near_m: 0.5,
         }
@@ -433,49 +438,67 @@ pub fn align(
         keep: options.starts,
     };
     let turns = search_turns(map, level, start, &search, min_points(options, coarsest));
-    descend_from(map, query, turns.into_iter().map(|(_, turn)| turn), Some(start), options)
+    let near = Some((start, options.min_correlation));
+    descend_from(map, query, turns.into_iter().map(|(_, turn)| (turn, near)), options)
 }
 
-/// Aligns `query` to `map` without a start: the search around every keyframe of the map,
-/// then descents from the best turns of them all (as many as [`AlignmentOptions::starts`]).
-/// For a query whose solver pose does not align; `None` when no keyframe sees enough of it.
-pub fn relocalize(map: &SceneMap, query: &Query, options: &AlignmentOptions) -> Option<Alignment> {
+/// Aligns `query` to `map` from many rough starts: the search around each of `hypotheses`
+/// (other poses the network's coordinates support) and each keyframe of the map, then
+/// descents from the best turns of them all (as many as [`AlignmentOptions::starts`]). For a
+/// query whose solver pose does not align; `None` when no start sees enough of the map. A
+/// pose within [`AlignmentOptions::near_m`] of the hypothesis it started from needs
+/// [`AlignmentOptions::min_correlation_hypothesis`], any other the far threshold.
+pub fn relocalize(
+    map: &SceneMap,
+    query: &Query,
+    hypotheses: &[WorldToCamera],
+    options: &AlignmentOptions,
+) -> Option<Alignment> {
     let (coarsest, level) = query.coarsest();
     let min_points = min_points(options, coarsest);
-    // A narrower, sparser search per keyframe than around a solver's pose: there are many.
+    // A narrower, sparser search per start than around a solver's pose: there are many.
     let search = Search {
         reach_deg: options.search_deg / 2.0,
         step_deg: options.search_step_deg,
         stride: 16,
         keep: 2,
     };
-    let mut turns: Vec<(f64, WorldToCamera)> = map
-        .keyframes
-        .iter()
-        .flat_map(|keyframe| search_turns(map, level, keyframe, &search, min_points))
+    let near = options.min_correlation_hypothesis;
+    let origins =
+        hypotheses.iter().map(|h| Some((h, near))).chain(map.keyframes.iter().map(|_| None));
+    let starts = hypotheses.iter().chain(&map.keyframes);
+    let mut turns: Vec<(f64, WorldToCamera, Origin<'_>)> = starts
+        .zip(origins)
+        .flat_map(|(start, origin)| {
+            let turns = search_turns(map, level, start, &search, min_points);
+            turns.into_iter().map(move |(score, turn)| (score, turn, origin))
+        })
         .collect();
-    // Best first; the sort is stable, so ties keep keyframe order.
+    // Best first; the sort is stable, so ties keep the order of the starts.
     turns.sort_by(|a, b| b.0.total_cmp(&a.0));
-    let starts = turns.into_iter().take(options.starts.max(1)).map(|(_, turn)| turn);
-    descend_from(map, query, starts, None, options)
+    let best = turns.into_iter().take(options.starts.max(1));
+    descend_from(map, query, best.map(|(_, turn, origin)| (turn, origin)), options)
 }
 
-/// Descents from `starts` in order until one is trusted; else the best of them. `origin`:
-/// the pose the search started from, if it was a solver's (see
-/// [`AlignmentOptions::min_correlation`]).
-fn descend_from(
+/// Where a start's search began, if at a pose the network supports, and the threshold for a
+/// pose near it.
+type Origin<'a> = Option<(&'a WorldToCamera, f64)>;
+
+/// Descents from `starts` in order until one is trusted; else the best of them. Each start
+/// comes with the pose its search began at, if that was one the network supports, and the
+/// threshold for a pose near it (else [`AlignmentOptions::min_correlation_far`] applies).
+fn descend_from<'a>(
     map: &SceneMap,
     query: &Query,
-    starts: impl Iterator<Item = WorldToCamera>,
-    origin: Option<&WorldToCamera>,
+    starts: impl Iterator<Item = (WorldToCamera, Origin<'a>)>,
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
     let mut best: Option<Alignment> = None;
-    for turn in starts {
+    for (turn, origin) in starts {
         let Some(mut aligned) = descend(map, query, turn, options) else { continue };
         let near =
-            origin.is_some_and(|o| (aligned.pose.centre() - o.centre()).norm() <= options.near_m);
-        aligned.required = if near { options.min_correlation } else { options.min_correlation_far };
+            origin.filter(|(o, _)| (aligned.pose.centre() - o.centre()).norm() <= options.near_m);
+        aligned.required = near.map_or(options.min_correlation_far, |(_, required)| required);
         let trusted = aligned.trusted();
         if best.is_none_or(|b| !b.trusted() && (trusted || aligned.correlation > b.correlation)) {
             best = Some(aligned);

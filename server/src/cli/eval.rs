@@ -37,7 +37,8 @@ pub struct EvalArgs {
     #[arg(long)]
     min_inlier_ratio: Option<f64>,
     /// Smallest correlation of the scene map's detail with the image at the aligned pose,
-    /// near the solver's pose or not (default: the service's, 0.25 near and 0.45 far).
+    /// wherever it started (default: the service's, 0.25 near the solver's pose, 0.35 near
+    /// another hypothesis, 0.45 otherwise).
     #[arg(long)]
     min_correlation: Option<f64>,
     /// Ignore the scene's photometric map: report the solver's poses under its own checks.
@@ -66,6 +67,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         args.min_inlier_ratio.unwrap_or(options.ransac.min_inlier_ratio);
     if let Some(required) = args.min_correlation {
         options.alignment.min_correlation = required;
+        options.alignment.min_correlation_hypothesis = required;
         options.alignment.min_correlation_far = required;
     }
     let mut localized = 0;
