@@ -289,19 +289,8 @@ pub(crate) struct Motion {
 
 impl Motion {
     pub fn new(pose: &WorldToCamera) -> Motion {
-        let r = &pose.rotation;
         Motion {
-            r: [
-                r[(0, 0)],
-                r[(0, 1)],
-                r[(0, 2)],
-                r[(1, 0)],
-                r[(1, 1)],
-                r[(1, 2)],
-                r[(2, 0)],
-                r[(2, 1)],
-                r[(2, 2)],
-            ],
+            r: pose.rotation_rows(),
             t: [pose.translation.x, pose.translation.y, pose.translation.z],
         }
     }

@@ -57,6 +57,23 @@ impl WorldToCamera {
         -(self.rotation.transpose() * self.translation)
     }
 
+    /// The rotation's entries row by row.
+    #[inline]
+    pub fn rotation_rows(&self) -> [f64; 9] {
+        let r = &self.rotation;
+        [
+            r[(0, 0)],
+            r[(0, 1)],
+            r[(0, 2)],
+            r[(1, 0)],
+            r[(1, 1)],
+            r[(1, 2)],
+            r[(2, 0)],
+            r[(2, 1)],
+            r[(2, 2)],
+        ]
+    }
+
     /// Applies a left perturbation `(w, dt)` in the camera frame.
     pub fn retract(&self, step: &Vector6<f64>) -> WorldToCamera {
         let turn = Rotation3::new(Vector3::new(step[0], step[1], step[2]));

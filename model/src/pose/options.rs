@@ -155,8 +155,8 @@ impl Default for HypothesisOptions {
 impl HypothesisOptions {
     /// Whether `a` and `b` are within `distinct_m` and `distinct_deg` of each other.
     pub fn same_pose(&self, a: &super::WorldToCamera, b: &super::WorldToCamera) -> bool {
-        let cos = ((a.rotation * b.rotation.transpose()).trace() - 1.0) / 2.0;
-        (a.centre() - b.centre()).norm() <= self.distinct_m
-            && cos.clamp(-1.0, 1.0).acos().to_degrees() <= self.distinct_deg
+        let isometry = |m| super::CameraPose::from_world_to_camera(m).isometry();
+        let difference = super::metrics::pose_error(&isometry(a), &isometry(b));
+        difference.translation_m <= self.distinct_m && difference.rotation_deg <= self.distinct_deg
     }
 }

@@ -464,11 +464,10 @@ pub fn relocalize(
         keep: 2,
     };
     let near = options.min_correlation_hypothesis;
-    let origins =
-        hypotheses.iter().map(|h| Some((h, near))).chain(map.keyframes.iter().map(|_| None));
-    let starts = hypotheses.iter().chain(&map.keyframes);
-    let mut turns: Vec<(f64, WorldToCamera, Origin<'_>)> = starts
-        .zip(origins)
+    let from_hypotheses = hypotheses.iter().map(|h| (h, Some((h, near))));
+    let from_keyframes = map.keyframes.iter().map(|k| (k, None));
+    let mut turns: Vec<(f64, WorldToCamera, Origin<'_>)> = from_hypotheses
+        .chain(from_keyframes)
         .flat_map(|(start, origin)| {
             let turns = search_turns(map, level, start, &search, min_points);
             turns.into_iter().map(move |(score, turn)| (score, turn, origin))

@@ -231,22 +231,8 @@ impl SceneMap {
 
 /// A keyframe as stored: rotation rows, then translation.
 fn keyframe_values(pose: &WorldToCamera) -> [f32; 12] {
-    let (r, t) = (pose.rotation, pose.translation);
-    [
-        r[(0, 0)],
-        r[(0, 1)],
-        r[(0, 2)],
-        r[(1, 0)],
-        r[(1, 1)],
-        r[(1, 2)],
-        r[(2, 0)],
-        r[(2, 1)],
-        r[(2, 2)],
-        t.x,
-        t.y,
-        t.z,
-    ]
-    .map(|v| v as f32)
+    let (r, t) = (pose.rotation_rows(), pose.translation);
+    [r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], t.x, t.y, t.z].map(|v| v as f32)
 }
 
 /// A stored keyframe (rotation rows, then translation), checked to be a rotation.
