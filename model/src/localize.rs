@@ -19,7 +19,7 @@ use crate::pose::{
     CameraPose, Correspondences, HypothesisOptions, NotLocalizedReason, PoseEstimate,
     RansacOptions, Verdict, ranked_hypotheses, solve_pose,
 };
-use crate::scene_map::{AlignmentOptions, GrayImage, Query, SceneMap, align, relocalize};
+use crate::scene_map::{AlignmentOptions, GrayImage, Query, SceneMap, Support, align, relocalize};
 
 /// How a frame is localized from the network's output. The RANSAC defaults suit a dense grid
 /// of network predictions: a higher inlier ratio than for generic correspondence sets, and a
@@ -295,7 +295,8 @@ pub fn check_with_map(
         .and_then(|(start, query)| align(map, query, &start, &options.alignment))
         .map(|a| (a, AlignmentStart::Solver));
     let aligned = match from_solver {
-        Some((a, _)) if a.trusted() => from_solver,
+        // An ambiguous view stays ambiguous: searching elsewhere could find one copy alone.
+        Some((a, _)) if a.passes() => from_solver,
         _ => {
             let searched = match &query {
                 Some(query) => {
@@ -305,14 +306,15 @@ pub fn check_with_map(
                         &prediction.intrinsics,
                         &options.hypotheses,
                     )?;
-                    relocalize(map, query, &hypotheses, &options.alignment)
+                    let support = Support { solver: candidate.as_ref(), hypotheses: &hypotheses };
+                    relocalize(map, query, &support, &options.alignment)
                 }
                 None => None,
             }
             .map(|a| (a, AlignmentStart::Search));
-            // A trusted one if either is, else the better match (for the report).
+            // One that passes if either does, else the better match (for the report).
             [from_solver, searched].into_iter().flatten().max_by(|a, b| {
-                let by_trust = a.0.trusted().cmp(&b.0.trusted());
+                let by_trust = a.0.passes().cmp(&b.0.passes());
                 by_trust.then(a.0.correlation.total_cmp(&b.0.correlation))
             })
         }
@@ -330,7 +332,15 @@ pub fn check_with_map(
         start,
         shift_m: candidate.map(|c| (aligned.pose.centre() - c.centre()).norm()),
     };
-    estimate.verdict = if !aligned.trusted() {
+    estimate.verdict = if let Some(rival) = aligned.rival {
+        Verdict::NotLocalized {
+            reason: NotLocalizedReason::AmbiguousView {
+                correlation: check.correlation,
+                rival_correlation: rival.correlation,
+                rival_distance_m: rival.distance_m,
+            },
+        }
+    } else if !aligned.trusted() {
         Verdict::NotLocalized {
             reason: NotLocalizedReason::ImageMismatch {
                 correlation: check.correlation,

@@ -15,7 +15,7 @@ use ofvl_model::net::{MultiSceneNet, NetConfig, export};
 use ofvl_model::pose::metrics::pose_error;
 use ofvl_model::pose::{CameraPose, NotLocalizedReason, Verdict, WorldToCamera};
 use ofvl_model::scene_map::{
-    AlignmentOptions, GrayImage, MapOptions, Query, SceneMap, align, relocalize,
+    AlignmentOptions, GrayImage, MapOptions, Query, SceneMap, Support, align, relocalize,
 };
 use ofvl_model::synth::{SynthConfig, write_dataset};
 use tempfile::TempDir;
@@ -95,7 +95,7 @@ fn images_too_small_or_maps_too_sparse_give_no_alignment() {
         let query = Query::new(&map, &image, &k, &options);
         let aligned = query.as_ref().and_then(|q| align(&map, q, &start, &options));
         assert!(aligned.is_none(), "{width}x{height}");
-        let found = query.as_ref().and_then(|q| relocalize(&map, q, &[], &options));
+        let found = query.as_ref().and_then(|q| relocalize(&map, q, &Support::default(), &options));
         assert!(found.is_none(), "{width}x{height}");
     }
 }
@@ -141,7 +141,7 @@ fn a_frame_is_found_from_the_keyframes_alone() {
     let image = GrayImage::from_rgb(&frame.load_color().unwrap());
     let options = AlignmentOptions::default();
     let query = Query::new(&map, &image, &frame.intrinsics, &options).unwrap();
-    let found = relocalize(&map, &query, &[], &options).unwrap();
+    let found = relocalize(&map, &query, &Support::default(), &options).unwrap();
     let error = pose_error(&camera_to_world(&found.pose), &frame.pose);
     assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
 }
@@ -239,4 +239,93 @@ fn a_pose_the_solver_missed_is_found_among_the_other_hypotheses() {
     );
     let error = pose_error(&estimate.pose.unwrap().isometry(), &frame.pose);
     assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
+}
+
+/// A wall at z = 4 m, 16 m wide and 3 m high, of 5 cm squares of random brightness; with
+/// `period` the pattern repeats every that many squares along x (wallpaper), else never.
+fn wall_brightness(x: f64, y: f64, period: Option<i64>) -> f32 {
+    let (mut column, row) = ((x / 0.05).floor() as i64, (y / 0.05).floor() as i64);
+    if let Some(period) = period {
+        column = column.rem_euclid(period);
+    }
+    let hash = (column.wrapping_mul(73_856_093) ^ row.wrapping_mul(19_349_663)) as u64;
+    let mixed = hash.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40;
+    0.15 + 0.7 * (mixed % 1000) as f32 / 1000.0
+}
+
+/// The wall seen by an upright camera at `(x, 0, 0)` looking along +z.
+fn wall_view(x: f64, k: &Intrinsics, period: Option<i64>) -> image::RgbImage {
+    image::RgbImage::from_fn(320, 240, |u, v| {
+        let (dx, dy) = ((u as f64 - k.cx) / k.fx, (v as f64 - k.cy) / k.fy);
+        let value = (255.0 * wall_brightness(x + 4.0 * dx, 4.0 * dy, period)).round() as u8;
+        image::Rgb([value; 3])
+    })
+}
+
+/// The wall's map: a point every 2 cm, its detail taken from a view straight at it (one
+/// camera every 2 m along the wall).
+fn wall_map(k: &Intrinsics, period: Option<i64>) -> SceneMap {
+    let views: Vec<GrayImage> = (-4..=4)
+        .map(|c| {
+            let view = GrayImage::from_rgb(&wall_view(f64::from(c) * 2.0, k, period));
+            ofvl_model::scene_map::detail_image(&view)
+        })
+        .collect();
+    let mut map = SceneMap {
+        points: Vec::new(),
+        intensity: Vec::new(),
+        detail: Vec::new(),
+        focal_px: k.fx as f32,
+        keyframes: Vec::new(),
+    };
+    for i in -400..400 {
+        for j in -75..75 {
+            let (x, y) = (f64::from(i) * 0.02 + 0.01, f64::from(j) * 0.02 + 0.01);
+            let camera = (x / 2.0).round();
+            let detail = &views[(camera + 4.0) as usize];
+            let (u, v) = (k.fx * (x - 2.0 * camera) / 4.0 + k.cx, k.fy * y / 4.0 + k.cy);
+            map.points.push([x as f32, y as f32, 4.0]);
+            map.intensity.push((255.0 * wall_brightness(x, y, period)).round() as u8);
+            let d = detail.bilinear(u as f32, v as f32);
+            map.detail.push((128.0 + 254.0 * d).round().clamp(0.0, 255.0) as u8);
+        }
+    }
+    map
+}
+
+#[test]
+fn a_view_of_wallpaper_that_repeats_is_ambiguous() {
+    let k = Intrinsics { fx: 262.0, fy: 262.0, cx: 159.5, cy: 119.5 };
+    // One descent: the rival can only come from the search beside the aligned pose.
+    let options = AlignmentOptions { starts: 1, ..AlignmentOptions::default() };
+    let truth = WorldToCamera::from_camera_to_world(&Isometry3::translation(0.2, 0.0, 0.0));
+    // The network's hypothesis: 5 cm and a degree off.
+    let hypothesis = WorldToCamera::from_camera_to_world(&perturbed(
+        &Isometry3::translation(0.2, 0.0, 0.0),
+        0.05,
+        1.0,
+    ));
+    let support = Support { solver: None, hypotheses: std::slice::from_ref(&hypothesis) };
+    let align_view = |period| {
+        let map = wall_map(&k, period);
+        let image = GrayImage::from_rgb(&wall_view(0.2, &k, period));
+        let query = Query::new(&map, &image, &k, &options).unwrap();
+        relocalize(&map, &query, &support, &options).unwrap()
+    };
+
+    // A wall that never repeats: the pose is found and trusted (one plane seen head-on
+    // leaves a shift along it and a turn about the other axis nearly interchangeable, so
+    // centimetres, not millimetres).
+    let unique = align_view(None);
+    assert!(unique.trusted(), "{unique:?}");
+    let error = pose_error(&camera_to_world(&unique.pose), &camera_to_world(&truth));
+    assert!(error.translation_m < 0.04 && error.rotation_deg < 0.5, "{error:?}");
+
+    // Wallpaper that repeats every 0.5 m: the view fits each copy as well, and is refused.
+    let repeating = align_view(Some(10));
+    assert!(repeating.passes(), "{repeating:?}");
+    let rival = repeating.rival.expect("a copy a period along");
+    let periods = rival.distance_m / 0.5;
+    assert!(periods > 0.5 && (periods - periods.round()).abs() < 0.1, "{rival:?}");
+    assert!(!repeating.trusted());
 }

@@ -89,6 +89,14 @@ pub enum NotLocalizedReason {
         correlation: f64,
         required: f64,
     },
+    /// The image agrees with the map at two distinct poses (a room that repeats its
+    /// structure): the view alone cannot tell which is right.
+    AmbiguousView {
+        correlation: f64,
+        rival_correlation: f64,
+        /// How far apart the two camera centres are (metres).
+        rival_distance_m: f64,
+    },
 }
 
 impl fmt::Display for NotLocalizedReason {
@@ -123,6 +131,17 @@ impl fmt::Display for NotLocalizedReason {
                 f,
                 "image does not match the map: correlation {correlation:.2}, {required:.2} required"
             ),
+            NotLocalizedReason::AmbiguousView {
+                correlation,
+                rival_correlation,
+                rival_distance_m,
+            } => {
+                write!(
+                    f,
+                    "ambiguous view: it matches the map at two poses {rival_distance_m:.2} m apart \
+                     (correlation {correlation:.2} and {rival_correlation:.2})"
+                )
+            }
         }
     }
 }

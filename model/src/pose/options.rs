@@ -144,7 +144,7 @@ impl Default for HypothesisOptions {
         HypothesisOptions {
             samples: 3000,
             inlier_threshold_px: 16.0,
-            keep: 40,
+            keep: 80,
             distinct_m: 0.1,
             distinct_deg: 3.0,
             seed: 0,

@@ -35,17 +35,24 @@ pub struct AlignmentOptions {
     /// others), best first, until one is trusted.
     pub starts: usize,
     /// The verdict's threshold on [`Alignment::correlation`] for a pose within `near_m` of
-    /// the start: the solver's pose corroborates it.
+    /// the solver's: the network corroborates it ([`Support`]).
     pub min_correlation: f64,
     /// The threshold for a pose within `near_m` of one of the network's other hypotheses
     /// ([`relocalize`]): weaker evidence than the solver's best pose (one of dozens), so
     /// a higher bar (a wrong pose near one scored 0.29, docs/scene-map.md).
     pub min_correlation_hypothesis: f64,
-    /// The threshold for a pose farther from the start, or found from the keyframes: the
-    /// image alone has to carry it (a view of one repetitive texture can fit a wrong pose
+    /// The threshold for a pose near none of the network's poses (found from the
+    /// keyframes, or moved far by its descent): the image alone has to carry it (a view of one repetitive texture can fit a wrong pose
     /// at 0.4, docs/scene-map.md).
     pub min_correlation_far: f64,
     pub near_m: f64,
+    /// Two aligned poses whose camera centres are farther apart than this (metres), or
+    /// whose rotations differ by more than `distinct_deg`, are different answers: when both
+    /// pass, the view is ambiguous ([`Alignment::rival`]), unless the rival's correlation is
+    /// under `rival_ratio` times the first's (a ratio test: one match clearly better).
+    pub distinct_m: f64,
+    pub distinct_deg: f64,
+    pub rival_ratio: f64,
 }
 
 impl Default for AlignmentOptions {
@@ -61,6 +68,9 @@ impl Default for AlignmentOptions {
             min_correlation_hypothesis: 0.35,
             min_correlation_far: 0.45,
             near_m: 0.5,
+            distinct_m: 0.1,
+            distinct_deg: 3.0,
+            rival_ratio: 0.85,
         }
     }
 }
@@ -79,12 +89,35 @@ pub struct Alignment {
     pub required: f64,
     /// Visible map points at the finest level.
     pub points: usize,
+    /// Another pose, distinct from this one, that passed its threshold too (a room that
+    /// repeats its structure aligns a view to each copy): then neither is trusted.
+    pub rival: Option<Rival>,
+}
+
+/// The other passing pose of an ambiguous view.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Rival {
+    pub correlation: f64,
+    /// Between the two camera centres (metres).
+    pub distance_m: f64,
 }
 
 impl Alignment {
-    /// Whether the verdict trusts this pose.
-    pub fn trusted(&self) -> bool {
+    /// Whether the correlation reaches the threshold.
+    pub fn passes(&self) -> bool {
         self.correlation >= self.required
+    }
+
+    /// Whether the verdict trusts this pose: it passes and no distinct pose passed too.
+    pub fn trusted(&self) -> bool {
+        self.passes() && self.rival.is_none()
+    }
+
+    fn distinct_from(&self, other: &Alignment, options: &AlignmentOptions) -> bool {
+        let turn = self.pose.rotation * other.pose.rotation.transpose();
+        let cos = ((turn.trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+        (self.pose.centre() - other.pose.centre()).norm() > options.distinct_m
+            || cos.acos().to_degrees() > options.distinct_deg
     }
 }
 
@@ -375,6 +408,19 @@ struct Search {
     keep: usize,
 }
 
+impl Search {
+    /// A narrower, sparser search than around a solver's pose, for the many rough starts
+    /// of [`relocalize`] and [`find_rival`]; the best `keep` turns of each.
+    fn rough(options: &AlignmentOptions, keep: usize) -> Search {
+        Search {
+            reach_deg: options.search_deg / 2.0,
+            step_deg: options.search_step_deg,
+            stride: 16,
+            keep,
+        }
+    }
+}
+
 /// Turns of `pose` about its camera's x and y axes on the `search` grid, best first by how
 /// well their view of the map correlates with `level` (with that score): the best and, up
 /// to `search.keep` in all, the next best at least 3 steps from those taken; none when too
@@ -421,9 +467,36 @@ fn search_turns(
     chosen.iter().map(|(score, cell)| (*score, turned(cell))).collect()
 }
 
-/// Aligns `query` to `map` starting at `start`: descents from the best turns of the search
-/// until one is trusted (or the best of them); `None` when too few map points are visible to
-/// judge.
+/// The poses the network's coordinates support, each lowering the correlation that an
+/// aligned pose near it needs (within [`AlignmentOptions::near_m`]): the network's
+/// agreement is evidence too. A pose near none needs [`AlignmentOptions::min_correlation_far`].
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Support<'a> {
+    /// RANSAC's best pose: [`AlignmentOptions::min_correlation`] near it.
+    pub solver: Option<&'a WorldToCamera>,
+    /// The network's other hypotheses ([`crate::pose::ranked_hypotheses`]):
+    /// [`AlignmentOptions::min_correlation_hypothesis`] near any of them.
+    pub hypotheses: &'a [WorldToCamera],
+}
+
+impl Support<'_> {
+    /// The threshold for an aligned `pose`: the lowest of the supports near it.
+    fn required(&self, pose: &WorldToCamera, options: &AlignmentOptions) -> f64 {
+        let near =
+            |support: &WorldToCamera| (pose.centre() - support.centre()).norm() <= options.near_m;
+        if self.solver.is_some_and(near) {
+            options.min_correlation
+        } else if self.hypotheses.iter().any(near) {
+            options.min_correlation_hypothesis
+        } else {
+            options.min_correlation_far
+        }
+    }
+}
+
+/// Aligns `query` to `map` starting at the solver's pose `start`: descents from the best
+/// turns of the search until one is trusted (or the best of them); `None` when too few map
+/// points are visible to judge.
 pub fn align(
     map: &SceneMap,
     query: &Query,
@@ -438,75 +511,122 @@ pub fn align(
         keep: options.starts,
     };
     let turns = search_turns(map, level, start, &search, min_points(options, coarsest));
-    let near = Some((start, options.min_correlation));
-    descend_from(map, query, turns.into_iter().map(|(_, turn)| (turn, near)), options)
+    let support = Support { solver: Some(start), hypotheses: &[] };
+    descend_from(map, query, turns.into_iter().map(|(_, turn)| turn), &support, options)
 }
 
-/// Aligns `query` to `map` from many rough starts: the search around each of `hypotheses`
-/// (other poses the network's coordinates support) and each keyframe of the map, then
-/// descents from the best turns of them all (as many as [`AlignmentOptions::starts`]). For a
-/// query whose solver pose does not align; `None` when no start sees enough of the map. A
-/// pose within [`AlignmentOptions::near_m`] of the hypothesis it started from needs
-/// [`AlignmentOptions::min_correlation_hypothesis`], any other the far threshold.
+/// Aligns `query` to `map` from many rough starts: the search around each of the network's
+/// other hypotheses (`support.hypotheses`) and each keyframe of the map; the best turns of
+/// them all are refined on the coarsest level and ranked again by how well they correlate
+/// there, and full descents start from the best of those (as many as
+/// [`AlignmentOptions::starts`]). For a query whose solver pose does not align; `None` when
+/// no start sees enough of the map.
 pub fn relocalize(
     map: &SceneMap,
     query: &Query,
-    hypotheses: &[WorldToCamera],
+    support: &Support<'_>,
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
     let (coarsest, level) = query.coarsest();
     let min_points = min_points(options, coarsest);
-    // A narrower, sparser search per start than around a solver's pose: there are many.
-    let search = Search {
-        reach_deg: options.search_deg / 2.0,
-        step_deg: options.search_step_deg,
-        stride: 16,
-        keep: 2,
-    };
-    let near = options.min_correlation_hypothesis;
-    let from_hypotheses = hypotheses.iter().map(|h| (h, Some((h, near))));
-    let from_keyframes = map.keyframes.iter().map(|k| (k, None));
-    let mut turns: Vec<(f64, WorldToCamera, Origin<'_>)> = from_hypotheses
-        .chain(from_keyframes)
-        .flat_map(|(start, origin)| {
-            let turns = search_turns(map, level, start, &search, min_points);
-            turns.into_iter().map(move |(score, turn)| (score, turn, origin))
-        })
+    let search = Search::rough(options, 2);
+    let mut turns: Vec<(f64, WorldToCamera)> = support
+        .hypotheses
+        .iter()
+        .chain(&map.keyframes)
+        .flat_map(|start| search_turns(map, level, start, &search, min_points))
         .collect();
     // Best first; the sort is stable, so ties keep the order of the starts.
     turns.sort_by(|a, b| b.0.total_cmp(&a.0));
-    let best = turns.into_iter().take(options.starts.max(1));
-    descend_from(map, query, best.map(|(_, turn, origin)| (turn, origin)), options)
+    // The search's score is coarse: a start in the right basin often ranks below a dozen
+    // wrong ones until a few steps of descent have pulled it in (docs/scene-map.md).
+    let mut refined: Vec<(f64, WorldToCamera)> = turns
+        .into_iter()
+        .take(options.starts.max(1) * PRE_RANKED_PER_START)
+        .filter_map(|(_, turn)| refine_coarsest(map, level, turn, min_points, options))
+        .collect();
+    refined.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let best = refined.into_iter().take(options.starts.max(1)).map(|(_, pose)| pose);
+    descend_from(map, query, best, support, options)
 }
 
-/// Where a start's search began, if at a pose the network supports, and the threshold for a
-/// pose near it.
-type Origin<'a> = Option<(&'a WorldToCamera, f64)>;
+/// How many turns per full descent [`relocalize`] refines on the coarsest level.
+const PRE_RANKED_PER_START: usize = 4;
 
-/// Descents from `starts` in order until one is trusted; else the best of them. Each start
-/// comes with the pose its search began at, if that was one the network supports, and the
-/// threshold for a pose near it (else [`AlignmentOptions::min_correlation_far`] applies).
-fn descend_from<'a>(
+/// Descents from `starts` in order; the first that passes, else the best of them. A pose
+/// that passes near the solver's ends the descents; one that passes elsewhere, which only
+/// the image vouches for, is checked for a rival among the remaining starts and then beside
+/// it ([`find_rival`]).
+fn descend_from(
     map: &SceneMap,
     query: &Query,
-    starts: impl Iterator<Item = (WorldToCamera, Origin<'a>)>,
+    starts: impl Iterator<Item = WorldToCamera>,
+    support: &Support<'_>,
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
+    let corroborated = |a: &Alignment| a.passes() && a.required <= options.min_correlation;
     let mut best: Option<Alignment> = None;
-    for (turn, origin) in starts {
-        let Some(mut aligned) = descend(map, query, turn, options) else { continue };
-        let near =
-            origin.filter(|(o, _)| (aligned.pose.centre() - o.centre()).norm() <= options.near_m);
-        aligned.required = near.map_or(options.min_correlation_far, |(_, required)| required);
-        let trusted = aligned.trusted();
-        if best.is_none_or(|b| !b.trusted() && (trusted || aligned.correlation > b.correlation)) {
-            best = Some(aligned);
+    for start in starts {
+        let Some(mut aligned) = descend(map, query, start, options) else { continue };
+        aligned.required = support.required(&aligned.pose, options);
+        match best.as_mut() {
+            Some(first) if first.passes() => {
+                first.rival = rival_of(first, &aligned, options);
+                if first.rival.is_some() {
+                    return best;
+                }
+            }
+            Some(first) if !aligned.passes() && aligned.correlation <= first.correlation => {}
+            _ => best = Some(aligned),
         }
-        if trusted {
-            break;
+        if best.as_ref().is_some_and(corroborated) {
+            return best;
         }
     }
+    if let Some(first) = best.as_mut().filter(|b| b.passes()) {
+        first.rival = find_rival(map, query, first, support, options);
+    }
     best
+}
+
+/// `other` as the rival of `first`: both pass, they are distinct poses, and `other`'s
+/// correlation is within [`AlignmentOptions::rival_ratio`] of `first`'s.
+fn rival_of(first: &Alignment, other: &Alignment, options: &AlignmentOptions) -> Option<Rival> {
+    let close = other.correlation >= options.rival_ratio * first.correlation;
+    (other.passes() && close && other.distinct_from(first, options)).then(|| Rival {
+        correlation: other.correlation,
+        distance_m: (other.pose.centre() - first.pose.centre()).norm(),
+    })
+}
+
+/// Camera shifts (x right, y down; metres) from which [`find_rival`] looks for a copy.
+const RIVAL_SHIFTS_M: [[f64; 2]; 6] =
+    [[0.3, 0.0], [-0.3, 0.0], [0.6, 0.0], [-0.6, 0.0], [0.0, 0.3], [0.0, -0.3]];
+
+/// A copy of the view beside an aligned pose: a wall of stripes or a row of equal shelves
+/// aligns the view again one period along (docs/scene-map.md). Descents from the pose
+/// shifted sideways and up or down ([`RIVAL_SHIFTS_M`]), each from the best turn of a
+/// search there, find such a copy; for a view that is unique they fail or come back.
+fn find_rival(
+    map: &SceneMap,
+    query: &Query,
+    first: &Alignment,
+    support: &Support<'_>,
+    options: &AlignmentOptions,
+) -> Option<Rival> {
+    let (coarsest, level) = query.coarsest();
+    let search = Search::rough(options, 1);
+    RIVAL_SHIFTS_M.iter().find_map(|&[x, y]| {
+        let shifted = WorldToCamera {
+            rotation: first.pose.rotation,
+            translation: first.pose.translation - Vector3::new(x, y, 0.0),
+        };
+        let turns = search_turns(map, level, &shifted, &search, min_points(options, coarsest));
+        let (_, turn) = turns.into_iter().next()?;
+        let mut aligned = descend(map, query, turn, options)?;
+        aligned.required = support.required(&aligned.pose, options);
+        rival_of(first, &aligned, options)
+    })
 }
 
 /// Fewest visible points at pyramid level `depth` (a quarter per level down).
@@ -523,49 +643,78 @@ fn descend(
 ) -> Option<Alignment> {
     let levels = &query.levels;
     for (depth, level) in levels.iter().enumerate().rev() {
-        let min_points = min_points(options, depth);
-        let probe = evaluate(map, level, &pose, (1.0, 0.0), None, 1);
-        if probe.points < min_points {
-            return None;
-        }
-        let mut brightness = fit_brightness(&probe.pairs);
-        let huber = (1.345 * 1.4826 * median_abs_residual(&probe.pairs, brightness)).max(1e-4);
-        let mut current = evaluate(map, level, &pose, brightness, Some(huber), 1);
-        let mut damping = 1e-3;
-        for _ in 0..options.iterations {
-            let n = current.points.max(1) as f64;
-            let mut system = current.hessian;
-            for i in 0..8 {
-                system[(i, i)] += damping * current.hessian[(i, i)] + 1e-9;
-            }
-            let Some(step) = system.cholesky().map(|c| -c.solve(&current.gradient)) else {
-                break;
-            };
-            let candidate = updated(&pose, &step);
-            let gains = (brightness.0 + step[6], brightness.1 + step[7]);
-            let next = evaluate(map, level, &candidate, gains, Some(huber), 1);
-            if next.points >= min_points && next.cost / (next.points as f64) < current.cost / n {
-                pose = candidate;
-                brightness = gains;
-                current = next;
-                damping = (damping / 3.0).max(1e-7);
-                if step.fixed_rows::<6>(0).norm() < 1e-6 {
-                    break;
-                }
-            } else {
-                damping *= 4.0;
-                if damping > 1e4 {
-                    break;
-                }
-            }
-        }
+        pose = descend_level(map, level, pose, min_points(options, depth), 1, options)?.0;
     }
     let finest = evaluate(map, &levels[0], &pose, (1.0, 0.0), None, 1);
     (finest.points >= options.min_points).then(|| Alignment {
         pose,
         correlation: region_correlation(map, &query.detail, &finest.visible),
-        // Set by the caller, which knows where the descent started from.
+        // Set by the caller, which knows the poses the network supports.
         required: options.min_correlation_far,
         points: finest.points,
+        rival: None,
     })
+}
+
+/// A turn from [`relocalize`]'s search refined on the coarsest level (every 4th map point)
+/// and scored by the brightness correlation there, for ranking the starts of full descents.
+fn refine_coarsest(
+    map: &SceneMap,
+    level: &Level,
+    turn: WorldToCamera,
+    min_points: usize,
+    options: &AlignmentOptions,
+) -> Option<(f64, WorldToCamera)> {
+    let (pose, sums) = descend_level(map, level, turn, min_points, 4, options)?;
+    Some((correlation(&sums.pairs), pose))
+}
+
+/// Levenberg-Marquardt on one pyramid level from `pose`, over every `stride`-th map point,
+/// with a brightness gain and offset fitted first; the pose reached and the sums there.
+/// `None` when fewer than `min_points` are visible at the start.
+fn descend_level(
+    map: &SceneMap,
+    level: &Level,
+    mut pose: WorldToCamera,
+    min_points: usize,
+    stride: usize,
+    options: &AlignmentOptions,
+) -> Option<(WorldToCamera, Sums)> {
+    let enough = |sums: &Sums| sums.points * stride >= min_points;
+    let probe = evaluate(map, level, &pose, (1.0, 0.0), None, stride);
+    if !enough(&probe) {
+        return None;
+    }
+    let mut brightness = fit_brightness(&probe.pairs);
+    let huber = (1.345 * 1.4826 * median_abs_residual(&probe.pairs, brightness)).max(1e-4);
+    let mut current = evaluate(map, level, &pose, brightness, Some(huber), stride);
+    let mut damping = 1e-3;
+    for _ in 0..options.iterations {
+        let n = current.points.max(1) as f64;
+        let mut system = current.hessian;
+        for i in 0..8 {
+            system[(i, i)] += damping * current.hessian[(i, i)] + 1e-9;
+        }
+        let Some(step) = system.cholesky().map(|c| -c.solve(&current.gradient)) else {
+            break;
+        };
+        let candidate = updated(&pose, &step);
+        let gains = (brightness.0 + step[6], brightness.1 + step[7]);
+        let next = evaluate(map, level, &candidate, gains, Some(huber), stride);
+        if enough(&next) && next.cost / (next.points as f64) < current.cost / n {
+            pose = candidate;
+            brightness = gains;
+            current = next;
+            damping = (damping / 3.0).max(1e-7);
+            if step.fixed_rows::<6>(0).norm() < 1e-6 {
+                break;
+            }
+        } else {
+            damping *= 4.0;
+            if damping > 1e4 {
+                break;
+            }
+        }
+    }
+    Some((pose, current))
 }

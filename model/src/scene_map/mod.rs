@@ -21,7 +21,7 @@ use std::path::Path;
 use candle_core::{DType, Device, Tensor};
 use rayon::prelude::*;
 
-pub use align::{Alignment, AlignmentOptions, Query, align, relocalize};
+pub use align::{Alignment, AlignmentOptions, Query, Support, align, relocalize};
 pub use gray::GrayImage;
 
 use crate::Error;

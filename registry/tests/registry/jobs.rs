@@ -78,7 +78,9 @@ catalogue_test!(cancelled_job_stops_its_worker, |env: Arc<Env>| async move {
 
 catalogue_test!(dead_worker_job_is_retried_then_failed, |env: Arc<Env>| async move {
     let queue = env.catalogue();
-    let stale = Duration::from_millis(50);
+    // Long enough that the live worker's heartbeat, sent just before each reaping, is not
+    // stale by then on a loaded machine (50 ms failed there).
+    let stale = Duration::from_millis(400);
     let id = queue.enqueue_job(&job("fine_tune", 2)).await.unwrap().id;
     let live = queue.enqueue_job(&job("fine_tune", 2)).await.unwrap().id;
     queue.claim_job("dies", None).await.unwrap().unwrap();
