@@ -57,6 +57,12 @@ impl WorldToCamera {
         -(self.rotation.transpose() * self.translation)
     }
 
+    /// How far apart two camera poses are: their centres (metres) and rotations (degrees).
+    pub fn difference(&self, other: &WorldToCamera) -> metrics::PoseError {
+        let isometry = |m| CameraPose::from_world_to_camera(m).isometry();
+        metrics::pose_error(&isometry(self), &isometry(other))
+    }
+
     /// The rotation's entries row by row.
     #[inline]
     pub fn rotation_rows(&self) -> [f64; 9] {

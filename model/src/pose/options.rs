@@ -155,8 +155,7 @@ impl Default for HypothesisOptions {
 impl HypothesisOptions {
     /// Whether `a` and `b` are within `distinct_m` and `distinct_deg` of each other.
     pub fn same_pose(&self, a: &super::WorldToCamera, b: &super::WorldToCamera) -> bool {
-        let isometry = |m| super::CameraPose::from_world_to_camera(m).isometry();
-        let difference = super::metrics::pose_error(&isometry(a), &isometry(b));
+        let difference = a.difference(b);
         difference.translation_m <= self.distinct_m && difference.rotation_deg <= self.distinct_deg
     }
 }

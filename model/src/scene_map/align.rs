@@ -42,8 +42,8 @@ pub struct AlignmentOptions {
     /// a higher bar (a wrong pose near one scored 0.29, docs/scene-map.md).
     pub min_correlation_hypothesis: f64,
     /// The threshold for a pose near none of the network's poses (found from the
-    /// keyframes, or moved far by its descent): the image alone has to carry it (a view of one repetitive texture can fit a wrong pose
-    /// at 0.4, docs/scene-map.md).
+    /// keyframes, or moved far by its descent): the image alone has to carry it (a view of
+    /// one repetitive texture can fit a wrong pose at 0.4, docs/scene-map.md).
     pub min_correlation_far: f64,
     pub near_m: f64,
     /// Two aligned poses whose camera centres are farther apart than this (metres), or
@@ -111,13 +111,6 @@ impl Alignment {
     /// Whether the verdict trusts this pose: it passes and no distinct pose passed too.
     pub fn trusted(&self) -> bool {
         self.passes() && self.rival.is_none()
-    }
-
-    fn distinct_from(&self, other: &Alignment, options: &AlignmentOptions) -> bool {
-        let turn = self.pose.rotation * other.pose.rotation.transpose();
-        let cos = ((turn.trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
-        (self.pose.centre() - other.pose.centre()).norm() > options.distinct_m
-            || cos.acos().to_degrees() > options.distinct_deg
     }
 }
 
@@ -593,10 +586,11 @@ fn descend_from(
 /// correlation is within [`AlignmentOptions::rival_ratio`] of `first`'s.
 fn rival_of(first: &Alignment, other: &Alignment, options: &AlignmentOptions) -> Option<Rival> {
     let close = other.correlation >= options.rival_ratio * first.correlation;
-    (other.passes() && close && other.distinct_from(first, options)).then(|| Rival {
-        correlation: other.correlation,
-        distance_m: (other.pose.centre() - first.pose.centre()).norm(),
-    })
+    let difference = other.pose.difference(&first.pose);
+    let distinct = difference.translation_m > options.distinct_m
+        || difference.rotation_deg > options.distinct_deg;
+    (other.passes() && close && distinct)
+        .then_some(Rival { correlation: other.correlation, distance_m: difference.translation_m })
 }
 
 /// Camera shifts (x right, y down; metres) from which [`find_rival`] looks for a copy.
