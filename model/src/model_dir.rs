@@ -102,9 +102,38 @@ impl ModelDir {
 
     /// Loads the shared blob and the blobs of every scene in the manifest.
     pub fn load(&self, device: &Device) -> Result<(MultiSceneNet, Manifest), Error> {
+        self.load_scenes(device, |_| true)
+    }
+
+    /// Loads the model without one of its scenes, to learn that scene again: its blob is
+    /// then rewritten by [`ModelDir::save_scene`] and the others stay as they are.
+    pub fn load_without(
+        &self,
+        device: &Device,
+        left_out: &str,
+    ) -> Result<(MultiSceneNet, Manifest), Error> {
         let manifest = self.read_manifest()?;
-        let scenes: Vec<(&str, PathBuf)> =
-            manifest.scenes.iter().map(|s| (s.name.as_str(), self.scene_path(&s.name))).collect();
+        if !manifest.scenes.iter().any(|s| s.name == left_out) {
+            return Err(Error::bad_file(
+                self.manifest_path(),
+                format!("the model has no scene {left_out:?} to learn again"),
+            ));
+        }
+        self.load_scenes(device, |name| name != left_out)
+    }
+
+    fn load_scenes(
+        &self,
+        device: &Device,
+        keep: impl Fn(&str) -> bool,
+    ) -> Result<(MultiSceneNet, Manifest), Error> {
+        let manifest = self.read_manifest()?;
+        let scenes: Vec<(&str, PathBuf)> = manifest
+            .scenes
+            .iter()
+            .filter(|s| keep(&s.name))
+            .map(|s| (s.name.as_str(), self.scene_path(&s.name)))
+            .collect();
         let net = export::load_files(&self.shared_path(), &scenes, device)?;
         Ok((net, manifest))
     }
@@ -127,8 +156,8 @@ impl ModelDir {
         self.write_manifest(manifest)
     }
 
-    /// Writes one scene's blob (with its map, if any) and records it in the manifest; other
-    /// files stay untouched.
+    /// Writes one scene's blob (with its map, if any) and records it in the manifest (in its
+    /// place there, if the manifest names it already); other files stay untouched.
     pub fn save_scene(
         &self,
         net: &MultiSceneNet,
@@ -140,8 +169,45 @@ impl ModelDir {
         let blob = export::scene_blob(net, scene, candle_core::DType::F32, map)?;
         export::write_atomic(&self.scene_path(name), &blob)?;
         let mut manifest = self.read_manifest()?;
-        manifest.scenes.retain(|s| &s.name != name);
-        manifest.scenes.push(SceneEntry { name: name.clone(), dataset: dataset.to_path_buf() });
+        let entry = SceneEntry { name: name.clone(), dataset: dataset.to_path_buf() };
+        match manifest.scenes.iter_mut().find(|s| &s.name == name) {
+            Some(existing) => *existing = entry,
+            None => manifest.scenes.push(entry),
+        }
         self.write_manifest(&manifest)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::net::{NetConfig, SceneInit};
+
+    /// Learning a scene again rewrites its blob alone and keeps its place in the manifest.
+    #[test]
+    fn a_scene_is_replaced_in_place() {
+        let folder = tempfile::tempdir().unwrap();
+        let dir = ModelDir::new(folder.path());
+        let names = ["a", "b", "c"];
+        let net = MultiSceneNet::new(NetConfig::tiny(), &names, 0, &Device::Cpu).unwrap();
+        let entry = |name: &str| SceneEntry { name: name.into(), dataset: name.into() };
+        let manifest = Manifest { scenes: names.map(entry).to_vec(), ..Manifest::default() };
+        dir.save(&net, &manifest).unwrap();
+        let read = |name: &str| std::fs::read(dir.scene_path(name)).unwrap();
+        let before = names.map(read);
+
+        let (mut without, _) = dir.load_without(&Device::Cpu, "b").unwrap();
+        assert_eq!(without.scenes(), ["a", "c"]);
+        let b = without.add_scene("b", SceneInit::Fresh { seed: 7 }).unwrap();
+        dir.save_scene(&without, b, None, Path::new("recaptured")).unwrap();
+
+        let manifest = dir.read_manifest().unwrap();
+        let order: Vec<_> = manifest.scenes.iter().map(|s| s.name.as_str()).collect();
+        assert_eq!(order, names);
+        assert_eq!(manifest.scenes[1].dataset, Path::new("recaptured"));
+        assert_eq!(read("a"), before[0]);
+        assert_eq!(read("c"), before[2]);
+        assert_ne!(read("b"), before[1]);
+        assert!(dir.load_without(&Device::Cpu, "d").is_err());
     }
 }

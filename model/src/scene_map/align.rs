@@ -403,7 +403,8 @@ struct Search {
 
 impl Search {
     /// A narrower, sparser search than around a solver's pose, for the many rough starts
-    /// of [`relocalize`] and [`find_rival`]; the best `keep` turns of each.
+    /// of [`relocalize`] and of the look beside a pose ([`RIVAL_SHIFTS_M`]); the best `keep`
+    /// turns of each.
     fn rough(options: &AlignmentOptions, keep: usize) -> Search {
         Search {
             reach_deg: options.search_deg / 2.0,
@@ -546,10 +547,12 @@ pub fn relocalize(
 /// How many turns per full descent [`relocalize`] refines on the coarsest level.
 const PRE_RANKED_PER_START: usize = 4;
 
-/// Descents from `starts` in order; the first that passes, else the best of them. A pose
-/// that passes near the solver's ends the descents; one that passes elsewhere, which only
-/// the image vouches for, is checked for a rival among the remaining starts and then beside
-/// it ([`find_rival`]).
+/// Descents from `starts` in order, and the answer among them ([`answer`]). A pose that
+/// passes near the solver's with a correlation that would carry it on the image alone ends
+/// the descents at once; a weaker one, or one that only the image vouches for, is checked
+/// against the remaining starts and then beside it ([`RIVAL_SHIFTS_M`]): a better pose
+/// there replaces it (a descent can stop one period of a texture short of the truth), an
+/// about equal one makes the view ambiguous.
 fn descend_from(
     map: &SceneMap,
     query: &Query,
@@ -557,71 +560,71 @@ fn descend_from(
     support: &Support<'_>,
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
-    let corroborated = |a: &Alignment| a.passes() && a.required <= options.min_correlation;
-    let mut best: Option<Alignment> = None;
+    let settled = |a: &Alignment| {
+        a.passes()
+            && a.required <= options.min_correlation
+            && a.correlation >= options.min_correlation_far
+    };
+    let mut aligned = Vec::new();
     for start in starts {
-        let Some(mut aligned) = descend(map, query, start, options) else { continue };
-        aligned.required = support.required(&aligned.pose, options);
-        match best.as_mut() {
-            Some(first) if first.passes() => {
-                first.rival = rival_of(first, &aligned, options);
-                if first.rival.is_some() {
-                    return best;
-                }
-            }
-            Some(first) if !aligned.passes() && aligned.correlation <= first.correlation => {}
-            _ => best = Some(aligned),
-        }
-        if best.as_ref().is_some_and(corroborated) {
-            return best;
+        let Some(mut alignment) = descend(map, query, start, options) else { continue };
+        alignment.required = support.required(&alignment.pose, options);
+        aligned.push(alignment);
+        let best = answer(&aligned, options)?;
+        if best.rival.is_some() || settled(&best) {
+            return Some(best);
         }
     }
-    if let Some(first) = best.as_mut().filter(|b| b.passes()) {
-        first.rival = find_rival(map, query, first, support, options);
+    let first = answer(&aligned, options)?;
+    if !first.passes() {
+        return Some(first);
     }
-    best
-}
-
-/// `other` as the rival of `first`: both pass, they are distinct poses, and `other`'s
-/// correlation is within [`AlignmentOptions::rival_ratio`] of `first`'s.
-fn rival_of(first: &Alignment, other: &Alignment, options: &AlignmentOptions) -> Option<Rival> {
-    let close = other.correlation >= options.rival_ratio * first.correlation;
-    let difference = other.pose.difference(&first.pose);
-    let distinct = difference.translation_m > options.distinct_m
-        || difference.rotation_deg > options.distinct_deg;
-    (other.passes() && close && distinct)
-        .then_some(Rival { correlation: other.correlation, distance_m: difference.translation_m })
-}
-
-/// Camera shifts (x right, y down; metres) from which [`find_rival`] looks for a copy.
-const RIVAL_SHIFTS_M: [[f64; 2]; 6] =
-    [[0.3, 0.0], [-0.3, 0.0], [0.6, 0.0], [-0.6, 0.0], [0.0, 0.3], [0.0, -0.3]];
-
-/// A copy of the view beside an aligned pose: a wall of stripes or a row of equal shelves
-/// aligns the view again one period along (docs/scene-map.md). Descents from the pose
-/// shifted sideways and up or down ([`RIVAL_SHIFTS_M`]), each from the best turn of a
-/// search there, find such a copy; for a view that is unique they fail or come back.
-fn find_rival(
-    map: &SceneMap,
-    query: &Query,
-    first: &Alignment,
-    support: &Support<'_>,
-    options: &AlignmentOptions,
-) -> Option<Rival> {
     let (coarsest, level) = query.coarsest();
     let search = Search::rough(options, 1);
-    RIVAL_SHIFTS_M.iter().find_map(|&[x, y]| {
+    for [x, y] in RIVAL_SHIFTS_M {
         let shifted = WorldToCamera {
             rotation: first.pose.rotation,
             translation: first.pose.translation - Vector3::new(x, y, 0.0),
         };
         let turns = search_turns(map, level, &shifted, &search, min_points(options, coarsest));
-        let (_, turn) = turns.into_iter().next()?;
-        let mut aligned = descend(map, query, turn, options)?;
-        aligned.required = support.required(&aligned.pose, options);
-        rival_of(first, &aligned, options)
-    })
+        let Some((_, turn)) = turns.into_iter().next() else { continue };
+        let Some(mut alignment) = descend(map, query, turn, options) else { continue };
+        alignment.required = support.required(&alignment.pose, options);
+        aligned.push(alignment);
+        if answer(&aligned, options).is_some_and(|best| best.rival.is_some()) {
+            break;
+        }
+    }
+    answer(&aligned, options)
 }
+
+/// The answer among aligned poses: the passing one of highest correlation, with a rival
+/// when a distinct pose passes too within [`AlignmentOptions::rival_ratio`] of it (a ratio
+/// test: one match clearly better); when none passes, the best match, for the report.
+fn answer(aligned: &[Alignment], options: &AlignmentOptions) -> Option<Alignment> {
+    let by_correlation = |a: &&Alignment, b: &&Alignment| a.correlation.total_cmp(&b.correlation);
+    let Some(best) = aligned.iter().filter(|a| a.passes()).max_by(by_correlation) else {
+        return aligned.iter().max_by(by_correlation).copied();
+    };
+    let rival = aligned.iter().find_map(|other| {
+        let difference = other.pose.difference(&best.pose);
+        let distinct = difference.translation_m > options.distinct_m
+            || difference.rotation_deg > options.distinct_deg;
+        (other.passes() && distinct && other.correlation >= options.rival_ratio * best.correlation)
+            .then_some(Rival {
+                correlation: other.correlation,
+                distance_m: difference.translation_m,
+            })
+    });
+    Some(Alignment { rival, ..*best })
+}
+
+/// Camera shifts (x right, y down; metres) from which [`descend_from`] looks beside a pose
+/// for a copy of the view (a wall of stripes or a row of equal shelves aligns it again one
+/// period along, docs/scene-map.md) or for a better pose: descents from the best turn of a
+/// search there; for a view that is unique they fail or come back.
+const RIVAL_SHIFTS_M: [[f64; 2]; 6] =
+    [[0.3, 0.0], [-0.3, 0.0], [0.6, 0.0], [-0.6, 0.0], [0.0, 0.3], [0.0, -0.3]];
 
 /// Fewest visible points at pyramid level `depth` (a quarter per level down).
 fn min_points(options: &AlignmentOptions, depth: usize) -> usize {
@@ -711,4 +714,39 @@ fn descend_level(
         }
     }
     Some((pose, current))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn at(x: f64, correlation: f64) -> Alignment {
+        Alignment {
+            pose: WorldToCamera { translation: Vector3::new(x, 0.0, 0.0), ..Default::default() },
+            correlation,
+            required: 0.25,
+            points: 5000,
+            rival: None,
+        }
+    }
+
+    #[test]
+    fn the_answer_is_the_best_match_unless_a_distinct_one_is_about_as_good() {
+        let options = AlignmentOptions::default();
+        let answer = |aligned: &[Alignment]| answer(aligned, &options).unwrap();
+        // A descent that stopped short passes weakly; one beside it fits far better.
+        let better = answer(&[at(0.0, 0.32), at(0.3, 0.64)]);
+        assert_eq!((better.pose, better.rival), (at(0.3, 0.0).pose, None));
+        // Two copies of the view about as good: ambiguous, whichever came first.
+        for pair in [[at(0.0, 0.5), at(0.5, 0.45)], [at(0.5, 0.45), at(0.0, 0.5)]] {
+            let ambiguous = answer(&pair);
+            assert_eq!(ambiguous.pose, at(0.0, 0.0).pose);
+            let rival = ambiguous.rival.unwrap();
+            assert_eq!((rival.correlation, rival.distance_m), (0.45, 0.5));
+        }
+        // The same pose twice is no rival; a distinct one that fails is none either.
+        assert_eq!(answer(&[at(0.0, 0.5), at(0.01, 0.49), at(0.6, 0.2)]).rival, None);
+        // None passes: the best match, for the report.
+        assert_eq!(answer(&[at(0.0, 0.1), at(0.5, 0.2)]).correlation, 0.2);
+    }
 }

@@ -4,8 +4,11 @@ use std::ops::ControlFlow;
 use std::path::PathBuf;
 use std::time::Duration;
 
+use anyhow::Context;
+use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use ofvl_model::dataset::NovelViewConfig;
+use ofvl_model::model_dir::ModelDir;
 use ofvl_model::net::SceneInit;
 use ofvl_model::net::finetune::{BufferConfig, FinetuneEvent};
 use ofvl_model::new_scene::{NewSceneOptions, learn_scene};
@@ -13,7 +16,8 @@ use ofvl_model::scene_map::MapOptions;
 
 /// Fine-tune a new scene's task-specific parameters (w~ of layers whose score is >= lambda,
 /// BN, SE, head) against the frozen shared weights of BASE, and write its blob to
-/// BASE/scenes/NAME.safetensors. No other file of BASE changes.
+/// BASE/scenes/NAME.safetensors. No other file of BASE changes (but the manifest, which
+/// lists the scene).
 #[derive(clap::Args)]
 pub struct AddSceneArgs {
     /// Base model folder (from `ofvl train-base`).
@@ -25,6 +29,10 @@ pub struct AddSceneArgs {
     /// Scene name; default: the folder's name.
     #[arg(long)]
     name: Option<String>,
+    /// Learn a scene the model has already (say, with a longer budget or a new capture):
+    /// it is learned as if new, without its current tensors, and its blob is replaced.
+    #[arg(long)]
+    replace: bool,
     /// Start from this existing scene's tensors, or `fresh` for the shared weights with a new
     /// BN, SE and head; default: the base's first scene.
     #[arg(long)]
@@ -82,8 +90,16 @@ pub struct AddSceneArgs {
 }
 
 pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
-    let (dir, mut net) = super::load_model(&args.base)?;
     let name = super::scene_name(args.name.as_deref(), &args.scene)?;
+    let (dir, mut net) = if args.replace {
+        let dir = ModelDir::new(&args.base);
+        let (net, _) = dir
+            .load_without(&Device::Cpu, &name)
+            .with_context(|| format!("loading model {}", args.base.display()))?;
+        (dir, net)
+    } else {
+        super::load_model(&args.base)?
+    };
     let init = match args.init.as_deref() {
         Some("fresh") => SceneInit::Fresh { seed: args.seed },
         Some(existing) => SceneInit::FromScene(net.scene_index(existing)?),
