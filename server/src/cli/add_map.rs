@@ -21,6 +21,10 @@ pub struct AddMapArgs {
     /// Scene name in the model; default: the folder's name.
     #[arg(long)]
     name: Option<String>,
+    /// Where the depth is noisy, place points on planes fitted to the readings around them
+    /// (docs/scene-map.md).
+    #[arg(long)]
+    fit_noisy_depth: bool,
 }
 
 pub fn run(args: &AddMapArgs) -> anyhow::Result<()> {
@@ -29,7 +33,8 @@ pub fn run(args: &AddMapArgs) -> anyhow::Result<()> {
     let scene = net.scene_index(&name)?;
     let started = Instant::now();
     let frames = Dataset::open(&args.scene, Split::Train)?.frames;
-    let map = SceneMap::build(&frames, &MapOptions::default())?;
+    let options = MapOptions { fit_noisy_depth: args.fit_noisy_depth, ..MapOptions::default() };
+    let map = SceneMap::build(&frames, &options)?;
     dir.save_scene(&net, scene, Some(&map), &args.scene)?;
     println!(
         "scene {name:?} of {}: map of {} points from {} training frames in {:.1} s",
