@@ -102,7 +102,7 @@ impl ModelDir {
 
     /// Loads the shared blob and the blobs of every scene in the manifest.
     pub fn load(&self, device: &Device) -> Result<(MultiSceneNet, Manifest), Error> {
-        self.load_scenes(device, |_| true)
+        self.load_scenes(device, self.read_manifest()?, |_| true)
     }
 
     /// Loads the model without one of its scenes, to learn that scene again: its blob is
@@ -119,15 +119,15 @@ impl ModelDir {
                 format!("the model has no scene {left_out:?} to learn again"),
             ));
         }
-        self.load_scenes(device, |name| name != left_out)
+        self.load_scenes(device, manifest, |name| name != left_out)
     }
 
     fn load_scenes(
         &self,
         device: &Device,
+        manifest: Manifest,
         keep: impl Fn(&str) -> bool,
     ) -> Result<(MultiSceneNet, Manifest), Error> {
-        let manifest = self.read_manifest()?;
         let scenes: Vec<(&str, PathBuf)> = manifest
             .scenes
             .iter()

@@ -28,7 +28,7 @@ pub struct AddMapArgs {
 }
 
 pub fn run(args: &AddMapArgs) -> anyhow::Result<()> {
-    let (dir, net) = super::load_model(&args.base)?;
+    let (dir, net) = super::load_model(&args.base, None)?;
     let name = super::scene_name(args.name.as_deref(), &args.scene)?;
     let scene = net.scene_index(&name)?;
     let started = Instant::now();

@@ -4,11 +4,8 @@ use std::ops::ControlFlow;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::Context;
-use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use ofvl_model::dataset::NovelViewConfig;
-use ofvl_model::model_dir::ModelDir;
 use ofvl_model::net::SceneInit;
 use ofvl_model::net::finetune::{BufferConfig, FinetuneEvent};
 use ofvl_model::new_scene::{NewSceneOptions, learn_scene};
@@ -91,15 +88,7 @@ pub struct AddSceneArgs {
 
 pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
     let name = super::scene_name(args.name.as_deref(), &args.scene)?;
-    let (dir, mut net) = if args.replace {
-        let dir = ModelDir::new(&args.base);
-        let (net, _) = dir
-            .load_without(&Device::Cpu, &name)
-            .with_context(|| format!("loading model {}", args.base.display()))?;
-        (dir, net)
-    } else {
-        super::load_model(&args.base)?
-    };
+    let (dir, mut net) = super::load_model(&args.base, args.replace.then_some(name.as_str()))?;
     let init = match args.init.as_deref() {
         Some("fresh") => SceneInit::Fresh { seed: args.seed },
         Some(existing) => SceneInit::FromScene(net.scene_index(existing)?),

@@ -53,7 +53,7 @@ fn parse_threshold(text: &str) -> Result<Threshold, String> {
 }
 
 pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
-    let (dir, net) = super::load_model(&args.base)?;
+    let (dir, net) = super::load_model(&args.base, None)?;
     let name = super::scene_name(args.name.as_deref(), &args.scene)?;
     let scene = net.scene_index(&name)?;
     let net = InferenceNet::new(&net, scene, DType::F32)?;

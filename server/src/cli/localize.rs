@@ -36,7 +36,7 @@ pub struct LocalizeArgs {
 }
 
 pub fn run(args: &LocalizeArgs) -> anyhow::Result<()> {
-    let (dir, net) = super::load_model(&args.base)?;
+    let (dir, net) = super::load_model(&args.base, None)?;
     let scene = net.scene_index(&args.scene)?;
     let net = InferenceNet::new(&net, scene, DType::F32)?;
     let map = dir.scene_map(&args.scene)?;

@@ -71,10 +71,15 @@ impl Cli {
 }
 
 /// The model folder at `base` and the network it holds, on the CPU.
-fn load_model(base: &Path) -> anyhow::Result<(ModelDir, MultiSceneNet)> {
+/// The model folder and its network; without scene `left_out`, when given, to learn that
+/// scene again.
+fn load_model(base: &Path, left_out: Option<&str>) -> anyhow::Result<(ModelDir, MultiSceneNet)> {
     let dir = ModelDir::new(base);
-    let (net, _) =
-        dir.load(&Device::Cpu).with_context(|| format!("loading model {}", base.display()))?;
+    let loaded = match left_out {
+        Some(name) => dir.load_without(&Device::Cpu, name),
+        None => dir.load(&Device::Cpu),
+    };
+    let (net, _) = loaded.with_context(|| format!("loading model {}", base.display()))?;
     Ok((dir, net))
 }
 
