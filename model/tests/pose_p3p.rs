@@ -46,20 +46,35 @@ proptest! {
 
     #[test]
     fn every_solution_explains_the_bearings(seed in any::<u64>()) {
-        let p = problem(seed);
-        let solutions = lambda_twist(&p.bearings, &p.points);
-        prop_assert!(solutions.as_slice().len() <= 4);
-        for s in solutions.as_slice() {
-            let orthogonality = (s.rotation.transpose() * s.rotation - nalgebra::Matrix3::identity()).abs().max();
-            prop_assert!(orthogonality < 1e-6, "R^T R - I = {orthogonality:e}");
-            prop_assert!((s.rotation.determinant() - 1.0).abs() < 1e-6);
-            for (y, x) in p.bearings.iter().zip(&p.points) {
-                let c = s.rotation * x + s.translation;
-                prop_assert!(c.z > 0.0);
-                prop_assert!(c.normalize().dot(y) > 1.0 - 1e-9);
-            }
+        solutions_explain_the_bearings(seed)?;
+    }
+}
+
+/// A draw whose depths Newton leaves off the distance equations: it once gave a solution with
+/// `R^T R - I` at 1.2e-6 and another 0.07 off a rotation (found by the property above).
+#[test]
+fn a_near_degenerate_draw_gives_only_rigid_solutions() {
+    solutions_explain_the_bearings(7_469_191_735_534_147_738).unwrap();
+}
+
+/// At most four solutions, each a rotation that puts the three points in front of the camera
+/// on their bearings.
+fn solutions_explain_the_bearings(seed: u64) -> Result<(), TestCaseError> {
+    let p = problem(seed);
+    let solutions = lambda_twist(&p.bearings, &p.points);
+    prop_assert!(solutions.as_slice().len() <= 4);
+    for s in solutions.as_slice() {
+        let orthogonality =
+            (s.rotation.transpose() * s.rotation - nalgebra::Matrix3::identity()).abs().max();
+        prop_assert!(orthogonality < 1e-6, "R^T R - I = {orthogonality:e}");
+        prop_assert!((s.rotation.determinant() - 1.0).abs() < 1e-6);
+        for (y, x) in p.bearings.iter().zip(&p.points) {
+            let c = s.rotation * x + s.translation;
+            prop_assert!(c.z > 0.0);
+            prop_assert!(c.normalize().dot(y) > 1.0 - 1e-9);
         }
     }
+    Ok(())
 }
 
 /// Over many random problems the true pose is found to high precision in all but a

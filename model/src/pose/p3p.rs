@@ -11,6 +11,10 @@ use nalgebra::{Matrix3, Vector2, Vector3};
 
 use super::WorldToCamera;
 
+/// Largest entry of `R^T R - I` accepted for a solution. Well-conditioned draws come out near
+/// 1e-14; a draw whose depths stay off the distance equations is off by 1e-6 or far more.
+const MAX_NON_RIGIDITY: f64 = 1e-9;
+
 /// Up to four solutions of one P3P problem, without allocating.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct P3pSolutions {
@@ -103,7 +107,12 @@ pub(crate) fn solve(bearings: &[Vector3<f64>; 3], points: &[Vector3<f64>; 3]) ->
             let camera_basis = Matrix3::from_columns(&[e12, e13, e12.cross(&e13)]);
             let rotation = camera_basis * world_basis_inv;
             let translation = c1 - rotation * x1;
-            if rotation.iter().chain(translation.iter()).all(|v| v.is_finite()) {
+            // Depths that Newton could not bring onto the distance equations (near-degenerate
+            // draws) give a basis change that is no rotation: not a solution.
+            let rigidity = (rotation.transpose() * rotation - Matrix3::identity()).abs().max();
+            if rigidity <= MAX_NON_RIGIDITY
+                && rotation.iter().chain(translation.iter()).all(|v| v.is_finite())
+            {
                 solutions.push(WorldToCamera { rotation, translation });
             }
         }
