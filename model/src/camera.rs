@@ -6,7 +6,7 @@
 //! only where a caller says so: the intrinsics map camera points to continuous pixel coordinates.
 
 use nalgebra::{
-    Isometry3, Matrix3, Matrix4, Point2, Point3, Rotation3, Translation3, UnitQuaternion,
+    Isometry3, Matrix3, Matrix4, Point2, Point3, Rotation3, Translation3, UnitQuaternion, Vector3,
 };
 use serde::{Deserialize, Serialize};
 
@@ -102,4 +102,33 @@ pub fn rigid_from_matrix(m: &Matrix4<f64>) -> Result<Isometry3<f64>, Error> {
     let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&r));
     let translation = Translation3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
     Ok(Isometry3::from_parts(translation, rotation))
+}
+
+/// Share of the cameras' x-axis scatter above which a direction counts as one the x axes
+/// span (a level direction) when finding up.
+const LEVEL_SPAN: f64 = 0.02;
+
+/// The world's up direction as cameras (their camera-to-world rotations) show it. Hand-held
+/// cameras pitch up and down but keep their image rows level, so up is the direction at right angles to every camera's x
+/// axis: the mean of their up axes (-y) less its parts along the directions the x axes
+/// span (eigenvectors of the x axes' scatter with a sizeable share of it). +z where nothing
+/// is left.
+pub fn upright(camera_to_world: &[Matrix3<f64>]) -> Vector3<f64> {
+    let mean: Vector3<f64> = camera_to_world.iter().map(|r| -(r * Vector3::y())).sum();
+    let scatter: Matrix3<f64> = camera_to_world
+        .iter()
+        .map(|r| {
+            let right = r * Vector3::x();
+            right * right.transpose()
+        })
+        .sum();
+    let eigen = scatter.symmetric_eigen();
+    let mut up = mean;
+    for (k, &value) in eigen.eigenvalues.iter().enumerate() {
+        if value > LEVEL_SPAN * camera_to_world.len() as f64 {
+            let direction = eigen.eigenvectors.column(k);
+            up -= direction * direction.dot(&up);
+        }
+    }
+    up.try_normalize(1e-6).unwrap_or_else(Vector3::z)
 }

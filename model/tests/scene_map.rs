@@ -15,7 +15,8 @@ use ofvl_model::net::{MultiSceneNet, NetConfig, export};
 use ofvl_model::pose::metrics::pose_error;
 use ofvl_model::pose::{CameraPose, NotLocalizedReason, Verdict, WorldToCamera};
 use ofvl_model::scene_map::{
-    AlignmentOptions, GrayImage, MapOptions, Query, SceneMap, Support, align, relocalize,
+    Alignment, AlignmentOptions, GrayImage, LazyViews, MapOptions, Query, SceneMap, Support, align,
+    relocalize,
 };
 use ofvl_model::synth::{SynthConfig, write_dataset};
 use tempfile::TempDir;
@@ -86,6 +87,7 @@ fn images_too_small_or_maps_too_sparse_give_no_alignment() {
         detail: vec![128, 200, 60],
         focal_px: 262.5,
         keyframes: vec![WorldToCamera::default()],
+        views: LazyViews::default(),
     };
     let k = Intrinsics { fx: 525.0, fy: 525.0, cx: 320.0, cy: 240.0 };
     let options = AlignmentOptions::default();
@@ -143,6 +145,38 @@ fn a_frame_is_found_from_the_keyframes_alone() {
     let query = Query::new(&map, &image, &frame.intrinsics, &options).unwrap();
     let found = relocalize(&map, &query, &Support::default(), &options).unwrap();
     let error = pose_error(&camera_to_world(&found.pose), &frame.pose);
+    assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
+}
+
+#[test]
+fn a_frame_that_no_keyframe_looks_like_is_found_from_the_maps_views() {
+    let (_dir, scenes) = rooms();
+    let frames = train_frames(&scenes[0]);
+    let frame = &frames[27];
+    // The only keyframes stand beside the frame's camera looking elsewhere (turned about the
+    // rooms' up, +z): a search about them alone does not reach the frame's view.
+    let keyframes = [90.0f64, 180.0].map(|deg| {
+        let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), deg.to_radians());
+        let centre = frame.pose.translation.vector + Vector3::new(0.2, -0.15, 0.05);
+        let pose = Isometry3::from_parts(Translation3::from(centre), turn * frame.pose.rotation);
+        WorldToCamera::from_camera_to_world(&pose)
+    });
+    let map = SceneMap {
+        keyframes: keyframes.to_vec(),
+        ..SceneMap::build(&frames, &MapOptions::default()).unwrap()
+    };
+    let image = GrayImage::from_rgb(&frame.load_color().unwrap());
+    let options = AlignmentOptions::default();
+    let query = Query::new(&map, &image, &frame.intrinsics, &options).unwrap();
+    let error = |a: &Alignment| pose_error(&camera_to_world(&a.pose), &frame.pose);
+
+    let keyframes_only = AlignmentOptions { retrieved_views: 0, ..options.clone() };
+    let missed = relocalize(&map, &query, &Support::default(), &keyframes_only);
+    assert!(missed.is_none_or(|a| error(&a).translation_m > 0.1), "{missed:?}");
+    // Found from a view of the map at a keyframe's position (whether the image alone carries
+    // it is the verdict's business: this frame's true pose scores 0.23).
+    let found = relocalize(&map, &query, &Support::default(), &options).unwrap();
+    let error = error(&found);
     assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
 }
 
@@ -277,6 +311,7 @@ fn wall_map(k: &Intrinsics, period: Option<i64>) -> SceneMap {
         detail: Vec::new(),
         focal_px: k.fx as f32,
         keyframes: Vec::new(),
+        views: LazyViews::default(),
     };
     for i in -400..400 {
         for j in -75..75 {

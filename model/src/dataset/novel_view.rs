@@ -25,7 +25,7 @@ use super::coords::{CoordGrid, STRIDE};
 use super::frame::{Frame, resized_intrinsics};
 use super::sample::{NetworkImage, TrainingSample};
 use crate::Error;
-use crate::camera::Intrinsics;
+use crate::camera::{Intrinsics, upright};
 
 /// Nearest depth (metres, along the optical axis) a splat may have.
 const NEAR: f64 = 0.1;
@@ -38,9 +38,6 @@ const SAME_SURFACE: f32 = 0.05;
 /// [`FREE_SPACE_MARGIN`] metres (depth noise).
 const FREE_SPACE_SLACK: f64 = 0.02;
 const FREE_SPACE_MARGIN: f64 = 0.05;
-/// Share of the cameras' x-axis scatter above which a direction counts as one the x axes
-/// span (a level direction) when finding up.
-const LEVEL_SPAN: f64 = 0.02;
 /// Up and down reach of a virtual camera, as a share of its horizontal reach.
 const VERTICAL_REACH: f64 = 0.1;
 /// Largest roll of a virtual camera about its optical axis (radians).
@@ -103,7 +100,7 @@ pub struct NovelViews {
     height: usize,
     config: NovelViewConfig,
     photometric: AugmentationRanges,
-    /// The world's up direction, from the training cameras (see [`upright`]).
+    /// The world's up direction, from the training cameras (see [`crate::camera::upright`]).
     up: Vector3<f64>,
 }
 
@@ -133,7 +130,7 @@ impl NovelViews {
             .into_par_iter()
             .map(|i| SourceFrame::load(&frames[(i as f64 * stride) as usize], width, height))
             .collect::<Result<Vec<_>, _>>()?;
-        let up = upright(&frames);
+        let up = frames_up(&frames);
         Ok(NovelViews { frames, width, height, config, photometric, up })
     }
 
@@ -399,29 +396,11 @@ impl SourceFrame {
     }
 }
 
-/// The world's up direction as the cameras show it. Hand-held cameras pitch up and down but
-/// keep their image rows level, so up is the direction at right angles to every camera's x
-/// axis: the mean of their up axes (-y) less its parts along the directions the x axes
-/// span (eigenvectors of the x axes' scatter with a sizeable share of it). +z where nothing
-/// is left.
-fn upright(frames: &[SourceFrame]) -> Vector3<f64> {
-    let mean: Vector3<f64> = frames.iter().map(|f| -(f.pose.rotation * Vector3::y())).sum();
-    let scatter: Matrix3<f64> = frames
-        .iter()
-        .map(|f| {
-            let right = f.pose.rotation * Vector3::x();
-            right * right.transpose()
-        })
-        .sum();
-    let eigen = scatter.symmetric_eigen();
-    let mut up = mean;
-    for (k, &value) in eigen.eigenvalues.iter().enumerate() {
-        if value > LEVEL_SPAN * frames.len() as f64 {
-            let direction = eigen.eigenvectors.column(k);
-            up -= direction * direction.dot(&up);
-        }
-    }
-    up.try_normalize(1e-6).unwrap_or_else(Vector3::z)
+/// The world's up direction as the frames' cameras show it ([`upright`]).
+fn frames_up(frames: &[SourceFrame]) -> Vector3<f64> {
+    let rotations: Vec<Matrix3<f64>> =
+        frames.iter().map(|f| f.pose.rotation.to_rotation_matrix().into_inner()).collect();
+    upright(&rotations)
 }
 
 /// Ground truth of a rendered view: each cell centre unprojected at the depth drawn there,
@@ -523,7 +502,7 @@ mod tests {
 
     fn views(scene: &SyntheticScene, indices: impl Iterator<Item = usize>) -> NovelViews {
         let frames: Vec<_> = indices.map(|i| source(scene, i)).collect();
-        let up = upright(&frames);
+        let up = frames_up(&frames);
         NovelViews {
             frames,
             width: SIZE.0,

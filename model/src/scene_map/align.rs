@@ -34,6 +34,10 @@ pub struct AlignmentOptions {
     /// Descents tried from the best turns of the search (each at least 3 steps from the
     /// others), best first, until one is trusted.
     pub starts: usize,
+    /// Views of the map from the keyframes' positions in every direction that look most
+    /// like the query ([`super::views`]), tried as rough starts by [`relocalize`] besides
+    /// the network's hypotheses and the keyframes themselves (0: none).
+    pub retrieved_views: usize,
     /// The verdict's threshold on [`Alignment::correlation`] for a pose within `near_m` of
     /// the solver's: the network corroborates it ([`Support`]).
     pub min_correlation: f64,
@@ -64,6 +68,7 @@ impl Default for AlignmentOptions {
             search_deg: 14.0,
             search_step_deg: 2.0,
             starts: 6,
+            retrieved_views: 16,
             min_correlation: 0.25,
             min_correlation_hypothesis: 0.35,
             min_correlation_far: 0.45,
@@ -532,17 +537,36 @@ pub fn relocalize(
         .collect();
     // Best first; the sort is stable, so ties keep the order of the starts.
     turns.sort_by(|a, b| b.0.total_cmp(&a.0));
+    turns.truncate(options.starts.max(1) * PRE_RANKED_PER_START);
+    let refine_all = |turns: Vec<(f64, WorldToCamera)>, keep: usize| {
+        let mut refined: Vec<(f64, WorldToCamera)> = turns
+            .into_iter()
+            .filter_map(|(_, turn)| refine_coarsest(map, level, turn, min_points, options))
+            .collect();
+        refined.sort_by(|a, b| b.0.total_cmp(&a.0));
+        refined.into_iter().take(keep).map(|(_, pose)| pose)
+    };
     // The search's score is coarse: a start in the right basin often ranks below a dozen
     // wrong ones until a few steps of descent have pulled it in (docs/scene-map.md).
-    let mut refined: Vec<(f64, WorldToCamera)> = turns
-        .into_iter()
-        .take(options.starts.max(1) * PRE_RANKED_PER_START)
-        .filter_map(|(_, turn)| refine_coarsest(map, level, turn, min_points, options))
-        .collect();
-    refined.sort_by(|a, b| b.0.total_cmp(&a.0));
-    let best = refined.into_iter().take(options.starts.max(1)).map(|(_, pose)| pose);
+    let from_network = refine_all(turns, options.starts.max(1));
+    // The views of the map most like the query have their own descents: ranked with the
+    // rest, their wrong ones would crowd out the network's right ones, and vice versa.
+    let retrieved: Vec<(f64, WorldToCamera)> = if options.retrieved_views > 0 {
+        let finest = &query.levels[0];
+        let views = map.views().starts(map, &finest.image, &finest.k, options.retrieved_views);
+        views
+            .iter()
+            .flat_map(|(_, view)| search_turns(map, level, view, &search, min_points))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let best = from_network.chain(refine_all(retrieved, RETRIEVED_DESCENTS));
     descend_from(map, query, best, support, options)
 }
+
+/// Full descents [`relocalize`] starts from the views of the map most like the query.
+const RETRIEVED_DESCENTS: usize = 3;
 
 /// How many turns per full descent [`relocalize`] refines on the coarsest level.
 const PRE_RANKED_PER_START: usize = 4;

@@ -14,9 +14,11 @@
 
 mod align;
 mod gray;
+mod views;
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
+use std::sync::OnceLock;
 
 use candle_core::{DType, Device, Tensor};
 use nalgebra::{Matrix3, Vector3};
@@ -84,6 +86,26 @@ pub struct SceneMap {
     pub focal_px: f32,
     /// Training camera poses, evenly spread over the capture.
     pub keyframes: Vec<WorldToCamera>,
+    /// The map rendered from the keyframes' positions in every direction, built on first use
+    /// by [`relocalize`].
+    pub views: LazyViews,
+}
+
+/// A cache of a map's [`views::ViewBank`], built from the map on first use; it plays no part
+/// in comparing maps (equal maps render equal views).
+#[derive(Debug, Clone, Default)]
+pub struct LazyViews(OnceLock<views::ViewBank>);
+
+impl PartialEq for LazyViews {
+    fn eq(&self, _: &LazyViews) -> bool {
+        true
+    }
+}
+
+impl SceneMap {
+    fn views(&self) -> &views::ViewBank {
+        self.views.0.get_or_init(|| views::ViewBank::render(self))
+    }
 }
 
 /// A candidate point: world position, brightness, gradient.
@@ -132,6 +154,7 @@ impl SceneMap {
                     detail: kept.iter().map(|&i| samples[i].detail).collect(),
                     focal_px,
                     keyframes,
+                    views: LazyViews::default(),
                 });
             }
             voxel *= 1.25;
@@ -223,6 +246,7 @@ impl SceneMap {
             detail: detail.to_vec1::<u8>()?,
             focal_px,
             keyframes,
+            views: LazyViews::default(),
         }))
     }
 

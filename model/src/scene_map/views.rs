@@ -1,0 +1,269 @@
+//! Thumbnails of the map seen from many directions, for queries whose network poses are all
+//! far off (a camera looking where the capture did not). At each keyframe's position the map
+//! is rendered, upright, in every direction of a yaw and pitch grid at 32x24 pixels; a query
+//! is shrunk to the same pinhole camera and compared with each by normalized correlation over
+//! the pixels both show. The best views are then moved and turned, still on thumbnails,
+//! to where their rendered view correlates best ([`climb`]), and become rough starts for
+//! [`super::relocalize`]; the verdict still decides.
+//!
+//! The views are built once per map, on first use: at most 120 per keyframe, 768 bytes
+//! each (3.6 MB for base room a3's 64 keyframes, 0.4-0.8 s on 2 cores).
+
+use nalgebra::{Matrix3, Vector3};
+use rayon::prelude::*;
+
+use super::{GrayImage, SceneMap};
+use crate::camera::{Intrinsics, upright};
+use crate::pose::WorldToCamera;
+
+/// The thumbnails' pinhole camera: 56 x 44 deg, about a Kinect's or a phone's main camera.
+const WIDTH: usize = 32;
+const HEIGHT: usize = 24;
+const FOCAL_PX: f64 = 30.0;
+/// Directions per keyframe position: yaw all the way round, pitch up and down.
+const YAW_STEPS: usize = 24;
+const PITCHES_DEG: [f64; 5] = [-45.0, -30.0, -15.0, 0.0, 15.0];
+/// Map points projected per view (every n-th of the map, at most this many).
+const POINTS_PER_VIEW: usize = 12_000;
+/// A pixel shows the surface nearest the camera: points within this factor of its nearest
+/// depth are averaged, farther ones are hidden.
+const DEPTH_SLACK: f32 = 1.1;
+/// Fewest pixels shown by both a view and the query for a comparison (of 768).
+const MIN_OVERLAP: usize = 250;
+/// Retrieved views closer than this to a better one (metres, degrees) are left out: the same
+/// start twice.
+const DISTINCT_M: f64 = 0.2;
+const DISTINCT_DEG: f64 = 20.0;
+
+/// The map rendered from the keyframes' positions in every direction of the grid.
+#[derive(Debug, Clone)]
+pub(crate) struct ViewBank {
+    poses: Vec<WorldToCamera>,
+    /// Per view, `WIDTH * HEIGHT` brightness values; 0 where no map point is seen.
+    pixels: Vec<u8>,
+}
+
+impl ViewBank {
+    pub(crate) fn render(map: &SceneMap) -> ViewBank {
+        let camera_to_world: Vec<Matrix3<f64>> =
+            map.keyframes.iter().map(|k| k.rotation.transpose()).collect();
+        let up = upright(&camera_to_world);
+        let poses: Vec<WorldToCamera> =
+            map.keyframes.iter().flat_map(|keyframe| grid_poses(keyframe.centre(), up)).collect();
+        let stride = map.points.len().div_ceil(POINTS_PER_VIEW).max(1);
+        let views: Vec<Vec<u8>> = poses.par_iter().map(|pose| render(map, pose, stride)).collect();
+        let (poses, pixels) = poses
+            .into_iter()
+            .zip(views)
+            .filter(|(_, view)| view.iter().filter(|&&p| p > 0).count() >= MIN_OVERLAP)
+            .fold((Vec::new(), Vec::new()), |(mut poses, mut pixels), (pose, view)| {
+                poses.push(pose);
+                pixels.extend(view);
+                (poses, pixels)
+            });
+        ViewBank { poses, pixels }
+    }
+
+    /// Rough poses for `image` (intrinsics `k`): the `count` views that correlate best with
+    /// it, each distinct from those before it, each then moved to where its rendered view
+    /// correlates best ([`climb`]); best first, with their scores.
+    pub(crate) fn starts(
+        &self,
+        map: &SceneMap,
+        image: &GrayImage,
+        k: &Intrinsics,
+        count: usize,
+    ) -> Vec<(f64, WorldToCamera)> {
+        let Some(query) = thumbnail(image, k) else { return Vec::new() };
+        let mut scored: Vec<(f64, usize)> = self
+            .pixels
+            .par_chunks(WIDTH * HEIGHT)
+            .enumerate()
+            .filter_map(|(index, view)| masked_correlation(view, &query).map(|c| (c, index)))
+            .collect();
+        // Best first; ties keep the bank's order, so the result does not depend on threads.
+        scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        let mut chosen: Vec<WorldToCamera> = Vec::new();
+        for (_, index) in scored {
+            if chosen.len() >= count {
+                break;
+            }
+            let pose = self.poses[index];
+            let distinct = |other: &WorldToCamera| {
+                let d = other.difference(&pose);
+                d.translation_m > DISTINCT_M || d.rotation_deg > DISTINCT_DEG
+            };
+            if chosen.iter().all(distinct) {
+                chosen.push(pose);
+            }
+        }
+        let stride = map.points.len().div_ceil(POINTS_PER_VIEW).max(1);
+        let mut climbed: Vec<(f64, WorldToCamera)> =
+            chosen.par_iter().map(|pose| climb(map, &query, *pose, stride)).collect();
+        climbed.sort_by(|a, b| b.0.total_cmp(&a.0));
+        climbed
+    }
+}
+
+/// Steps of [`climb`]: camera moves (metres) and turns (degrees), coarse to fine.
+const CLIMB_STEPS: [(f64, f64); 3] = [(0.2, 4.0), (0.1, 2.0), (0.05, 1.0)];
+/// Most moves per step size.
+const CLIMB_MOVES: usize = 8;
+
+/// Hill climbing on the thumbnails' correlation from `pose`: at each step size, the best of
+/// the moves along and turns about the camera's three axes, while one improves. Its basin
+/// is wider than the descent's on single points (a thumbnail pixel averages a surface), so
+/// a view from a keyframe's position some decimetres off becomes a start the descent can
+/// take.
+fn climb(
+    map: &SceneMap,
+    query: &[f32],
+    mut pose: WorldToCamera,
+    stride: usize,
+) -> (f64, WorldToCamera) {
+    let score = |pose: &WorldToCamera| {
+        masked_correlation(&render(map, pose, stride), query).unwrap_or(-1.0)
+    };
+    let mut best = score(&pose);
+    for (move_m, turn_deg) in CLIMB_STEPS {
+        let turn = turn_deg.to_radians();
+        for _ in 0..CLIMB_MOVES {
+            let neighbours = (0..12).map(|i| {
+                let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
+                let mut step = nalgebra::Vector6::zeros();
+                // Turns about x, y, z, then moves along x, y, z (camera frame).
+                step[i / 2] = sign * if i < 6 { turn } else { move_m };
+                pose.retract(&step)
+            });
+            let Some((value, next)) = neighbours
+                .map(|candidate| (score(&candidate), candidate))
+                .max_by(|a, b| a.0.total_cmp(&b.0))
+            else {
+                break;
+            };
+            if value <= best {
+                break;
+            }
+            (best, pose) = (value, next);
+        }
+    }
+    (best, pose)
+}
+
+/// Upright cameras at `centre` looking in every direction of the grid.
+fn grid_poses(centre: Vector3<f64>, up: Vector3<f64>) -> impl Iterator<Item = WorldToCamera> {
+    let across = up
+        .cross(&Vector3::x())
+        .try_normalize(1e-6)
+        .unwrap_or_else(|| up.cross(&Vector3::y()).normalize());
+    let along = up.cross(&across);
+    (0..YAW_STEPS).flat_map(move |yaw| {
+        let yaw = yaw as f64 * std::f64::consts::TAU / YAW_STEPS as f64;
+        PITCHES_DEG.iter().map(move |pitch| {
+            let pitch = pitch.to_radians();
+            let forward = (along * yaw.cos() + across * yaw.sin()) * pitch.cos() + up * pitch.sin();
+            // Camera axes in the world: x right (level), y down, z forward.
+            let right = (-up).cross(&forward).normalize();
+            let down = forward.cross(&right);
+            let rotation =
+                Matrix3::from_rows(&[right.transpose(), down.transpose(), forward.transpose()]);
+            WorldToCamera { rotation, translation: -(rotation * centre) }
+        })
+    })
+}
+
+/// The thumbnail camera's pixel of a camera-frame point, if in view.
+fn pixel_of(p: &Vector3<f64>) -> Option<usize> {
+    if p.z <= 0.05 {
+        return None;
+    }
+    let u = (FOCAL_PX * p.x / p.z + (WIDTH as f64 - 1.0) / 2.0).round();
+    let v = (FOCAL_PX * p.y / p.z + (HEIGHT as f64 - 1.0) / 2.0).round();
+    let inside = (0.0..WIDTH as f64).contains(&u) && (0.0..HEIGHT as f64).contains(&v);
+    inside.then(|| v as usize * WIDTH + u as usize)
+}
+
+/// The map's brightness seen from `pose`: per pixel the mean of the points on its nearest
+/// surface (every `stride`-th point), 1..=255; 0 where none is seen.
+fn render(map: &SceneMap, pose: &WorldToCamera, stride: usize) -> Vec<u8> {
+    let projected: Vec<(usize, f32, u8)> = map
+        .points
+        .iter()
+        .zip(&map.intensity)
+        .step_by(stride)
+        .filter_map(|(p, &intensity)| {
+            let world = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            let camera = pose.rotation * world + pose.translation;
+            pixel_of(&camera).map(|pixel| (pixel, camera.z as f32, intensity))
+        })
+        .collect();
+    let mut nearest = vec![f32::INFINITY; WIDTH * HEIGHT];
+    for &(pixel, depth, _) in &projected {
+        nearest[pixel] = nearest[pixel].min(depth);
+    }
+    let mut sums = vec![(0u32, 0u32); WIDTH * HEIGHT];
+    for &(pixel, depth, intensity) in &projected {
+        if depth <= nearest[pixel] * DEPTH_SLACK {
+            sums[pixel].0 += u32::from(intensity);
+            sums[pixel].1 += 1;
+        }
+    }
+    sums.iter()
+        .map(|&(sum, count)| sum.checked_div(count).map_or(0, |mean| mean.clamp(1, 255) as u8))
+        .collect()
+}
+
+/// `image` (intrinsics `k`) seen through the thumbnail camera, sampled at each thumbnail pixel's ray; NaN outside the image. `None` for an image
+/// too small.
+fn thumbnail(image: &GrayImage, k: &Intrinsics) -> Option<Vec<f32>> {
+    let scale = FOCAL_PX / k.fx;
+    if !(scale.is_finite() && scale > 0.0) {
+        return None;
+    }
+    // Area-averaged to the thumbnail's scale: pixel x there is centred at (x + 0.5) / scale
+    // - 0.5 here (as `GrayImage::shrunk` says).
+    let (small, scale) =
+        if scale < 1.0 { (image.shrunk(scale), scale) } else { (image.clone(), 1.0) };
+    if small.width < 2 || small.height < 2 {
+        return None;
+    }
+    let centre = ((WIDTH as f64 - 1.0) / 2.0, (HEIGHT as f64 - 1.0) / 2.0);
+    let pixels = (0..WIDTH * HEIGHT)
+        .map(|i| {
+            let (x, y) = ((i % WIDTH) as f64 - centre.0, (i / WIDTH) as f64 - centre.1);
+            // The ray's pixel in the query, then in the shrunk image (centres at +0.5).
+            let u = (k.fx * x / FOCAL_PX + k.cx + 0.5) * scale - 0.5;
+            let v = (k.fy * y / FOCAL_PX + k.cy + 0.5) * scale - 0.5;
+            let inside = u >= 0.0
+                && v >= 0.0
+                && u < (small.width - 1) as f64
+                && v < (small.height - 1) as f64;
+            if inside { small.bilinear(u as f32, v as f32) * 255.0 } else { f32::NAN }
+        })
+        .collect();
+    Some(pixels)
+}
+
+/// Normalized correlation of a view with the query over the pixels both show; `None` when
+/// they share fewer than [`MIN_OVERLAP`] or either is flat there.
+fn masked_correlation(view: &[u8], query: &[f32]) -> Option<f64> {
+    let (mut n, mut sa, mut sb, mut saa, mut sbb, mut sab) = (0usize, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for (&a, &b) in view.iter().zip(query) {
+        if a == 0 || b.is_nan() {
+            continue;
+        }
+        let (a, b) = (f64::from(a), f64::from(b));
+        n += 1;
+        sa += a;
+        sb += b;
+        saa += a * a;
+        sbb += b * b;
+        sab += a * b;
+    }
+    if n < MIN_OVERLAP {
+        return None;
+    }
+    let count = n as f64;
+    let (va, vb) = (saa - sa * sa / count, sbb - sb * sb / count);
+    (va > 1e-6 && vb > 1e-6).then(|| (sab - sa * sb / count) / (va * vb).sqrt())
+}
