@@ -2,7 +2,8 @@
 //!
 //! Shared blobs are kept once per base model (as bytes; parsing one is cheap beside its
 //! load). Scene networks are cached by (scene id, version) in an LRU bounded by the bytes of
-//! their blobs, so a new version (re-training, rollback) is picked up by the next request
+//! their blobs and of their maps' views (built on a scene's first relocalization, counted
+//! from the start), so a new version (re-training, rollback) is picked up by the next request
 //! without a restart, and an old one ages out.
 
 use std::collections::HashMap;
@@ -57,7 +58,7 @@ impl ModelCache {
         }
     }
 
-    /// Scene networks cached now and their blob bytes.
+    /// Scene networks cached now and their bytes (blobs and the maps' views).
     pub fn usage(&self) -> (usize, usize) {
         let lru = self.scenes.lock().unwrap_or_else(|e| e.into_inner());
         (lru.entries.len(), lru.bytes)
@@ -89,7 +90,8 @@ impl ModelCache {
             scene_id: scene.id.clone(),
             name: scene.name.clone(),
             version: version.version,
-            bytes: version.bytes as usize,
+            // The map's views are built on the first relocalization: counted from the start.
+            bytes: version.bytes as usize + map.as_ref().map_or(0, SceneMap::views_bytes),
             net,
             map,
         });

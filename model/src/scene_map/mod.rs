@@ -103,6 +103,12 @@ impl PartialEq for LazyViews {
 }
 
 impl SceneMap {
+    /// The most memory the map's views take once [`relocalize`] has built them, for caches
+    /// bounded by bytes.
+    pub fn views_bytes(&self) -> usize {
+        views::ViewBank::max_bytes(self.keyframes.len())
+    }
+
     fn views(&self) -> &views::ViewBank {
         self.views.0.get_or_init(|| views::ViewBank::render(self))
     }

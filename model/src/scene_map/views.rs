@@ -44,6 +44,12 @@ pub(crate) struct ViewBank {
 }
 
 impl ViewBank {
+    /// The most memory the views of a map with `keyframes` keyframes take.
+    pub(crate) fn max_bytes(keyframes: usize) -> usize {
+        let per_view = WIDTH * HEIGHT + std::mem::size_of::<WorldToCamera>();
+        keyframes * YAW_STEPS * PITCHES_DEG.len() * per_view
+    }
+
     pub(crate) fn render(map: &SceneMap) -> ViewBank {
         let camera_to_world: Vec<Matrix3<f64>> =
             map.keyframes.iter().map(|k| k.rotation.transpose()).collect();
