@@ -41,6 +41,10 @@ pub struct EvalArgs {
     /// another hypothesis, 0.45 otherwise).
     #[arg(long)]
     min_correlation: Option<f64>,
+    /// Views of the scene map tried as starts when the solver's pose does not align (default:
+    /// the service's, 16; 0: none, as before they existed).
+    #[arg(long)]
+    retrieved_views: Option<usize>,
     /// Ignore the scene's photometric map: report the solver's poses under its own checks.
     #[arg(long)]
     no_map: bool,
@@ -69,6 +73,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         options.alignment.min_correlation = required;
         options.alignment.min_correlation_hypothesis = required;
         options.alignment.min_correlation_far = required;
+    }
+    if let Some(views) = args.retrieved_views {
+        options.alignment.retrieved_views = views;
     }
     let mut localized = 0;
     let model = SceneModel { net: &net, map: map.as_ref() };
