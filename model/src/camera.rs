@@ -109,10 +109,10 @@ pub fn rigid_from_matrix(m: &Matrix4<f64>) -> Result<Isometry3<f64>, Error> {
 const LEVEL_SPAN: f64 = 0.02;
 
 /// The world's up direction as cameras (their camera-to-world rotations) show it. Hand-held
-/// cameras pitch up and down but keep their image rows level, so up is the direction at right angles to every camera's x
-/// axis: the mean of their up axes (-y) less its parts along the directions the x axes
-/// span (eigenvectors of the x axes' scatter with a sizeable share of it). +z where nothing
-/// is left.
+/// cameras pitch up and down but keep their image rows level, so up is the direction at
+/// right angles to every camera's x axis: the mean of their up axes (-y) less its parts
+/// along the directions the x axes span (eigenvectors of the x axes' scatter with a sizeable
+/// share of it). +z where nothing is left.
 pub fn upright(camera_to_world: &[Matrix3<f64>]) -> Vector3<f64> {
     let mean: Vector3<f64> = camera_to_world.iter().map(|r| -(r * Vector3::y())).sum();
     let scatter: Matrix3<f64> = camera_to_world
@@ -131,4 +131,14 @@ pub fn upright(camera_to_world: &[Matrix3<f64>]) -> Vector3<f64> {
         }
     }
     up.try_normalize(1e-6).unwrap_or_else(Vector3::z)
+}
+
+/// Two level directions at right angles to each other and to `up` (a unit vector): a basis
+/// of the horizontal plane.
+pub fn level_axes(up: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let across = up
+        .cross(&Vector3::x())
+        .try_normalize(1e-6)
+        .unwrap_or_else(|| up.cross(&Vector3::y()).normalize());
+    (across, up.cross(&across))
 }

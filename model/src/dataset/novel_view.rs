@@ -25,7 +25,7 @@ use super::coords::{CoordGrid, STRIDE};
 use super::frame::{Frame, resized_intrinsics};
 use super::sample::{NetworkImage, TrainingSample};
 use crate::Error;
-use crate::camera::{Intrinsics, upright};
+use crate::camera::{Intrinsics, level_axes, upright};
 
 /// Nearest depth (metres, along the optical axis) a splat may have.
 const NEAR: f64 = 0.1;
@@ -141,11 +141,7 @@ impl NovelViews {
         let (reach, up) = (self.config.offset, self.up);
         // A point in the horizontal disc of radius `reach` about the anchor camera, a little
         // up or down.
-        let across = up
-            .cross(&Vector3::x())
-            .try_normalize(1e-6)
-            .unwrap_or_else(|| up.cross(&Vector3::y()).normalize());
-        let along = up.cross(&across);
+        let (across, along) = level_axes(&up);
         let (radius, angle) = (reach * rng.random::<f64>().sqrt(), rng.random_range(0.0..TAU));
         let centre = anchor.pose.translation.vector
             + radius * (angle.cos() * across + angle.sin() * along)

@@ -554,10 +554,7 @@ pub fn relocalize(
     let retrieved: Vec<(f64, WorldToCamera)> = if options.retrieved_views > 0 {
         let finest = &query.levels[0];
         let views = map.views().starts(map, &finest.image, &finest.k, options.retrieved_views);
-        views
-            .iter()
-            .flat_map(|(_, view)| search_turns(map, level, view, &search, min_points))
-            .collect()
+        views.iter().flat_map(|view| search_turns(map, level, view, &search, min_points)).collect()
     } else {
         Vec::new()
     };

@@ -13,7 +13,7 @@ use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
 use super::{GrayImage, SceneMap};
-use crate::camera::{Intrinsics, upright};
+use crate::camera::{Intrinsics, level_axes, upright};
 use crate::pose::WorldToCamera;
 
 /// The thumbnails' pinhole camera: 56 x 44 deg, about a Kinect's or a phone's main camera.
@@ -56,7 +56,7 @@ impl ViewBank {
         let up = upright(&camera_to_world);
         let poses: Vec<WorldToCamera> =
             map.keyframes.iter().flat_map(|keyframe| grid_poses(keyframe.centre(), up)).collect();
-        let stride = map.points.len().div_ceil(POINTS_PER_VIEW).max(1);
+        let stride = point_stride(map);
         let views: Vec<Vec<u8>> = poses.par_iter().map(|pose| render(map, pose, stride)).collect();
         let (poses, pixels) = poses
             .into_iter()
@@ -72,14 +72,14 @@ impl ViewBank {
 
     /// Rough poses for `image` (intrinsics `k`): the `count` views that correlate best with
     /// it, each distinct from those before it, each then moved to where its rendered view
-    /// correlates best ([`climb`]); best first, with their scores.
+    /// correlates best ([`climb`]); best first.
     pub(crate) fn starts(
         &self,
         map: &SceneMap,
         image: &GrayImage,
         k: &Intrinsics,
         count: usize,
-    ) -> Vec<(f64, WorldToCamera)> {
+    ) -> Vec<WorldToCamera> {
         let Some(query) = thumbnail(image, k) else { return Vec::new() };
         let mut scored: Vec<(f64, usize)> = self
             .pixels
@@ -103,11 +103,11 @@ impl ViewBank {
                 chosen.push(pose);
             }
         }
-        let stride = map.points.len().div_ceil(POINTS_PER_VIEW).max(1);
+        let stride = point_stride(map);
         let mut climbed: Vec<(f64, WorldToCamera)> =
             chosen.par_iter().map(|pose| climb(map, &query, *pose, stride)).collect();
         climbed.sort_by(|a, b| b.0.total_cmp(&a.0));
-        climbed
+        climbed.into_iter().map(|(_, pose)| pose).collect()
     }
 }
 
@@ -156,13 +156,14 @@ fn climb(
     (best, pose)
 }
 
+/// Every how many map points a view projects ([`POINTS_PER_VIEW`] at most).
+fn point_stride(map: &SceneMap) -> usize {
+    map.points.len().div_ceil(POINTS_PER_VIEW).max(1)
+}
+
 /// Upright cameras at `centre` looking in every direction of the grid.
 fn grid_poses(centre: Vector3<f64>, up: Vector3<f64>) -> impl Iterator<Item = WorldToCamera> {
-    let across = up
-        .cross(&Vector3::x())
-        .try_normalize(1e-6)
-        .unwrap_or_else(|| up.cross(&Vector3::y()).normalize());
-    let along = up.cross(&across);
+    let (across, along) = level_axes(&up);
     (0..YAW_STEPS).flat_map(move |yaw| {
         let yaw = yaw as f64 * std::f64::consts::TAU / YAW_STEPS as f64;
         PITCHES_DEG.iter().map(move |pitch| {

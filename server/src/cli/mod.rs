@@ -70,9 +70,8 @@ impl Cli {
     }
 }
 
-/// The model folder at `base` and the network it holds, on the CPU.
-/// The model folder and its network; without scene `left_out`, when given, to learn that
-/// scene again.
+/// The model folder at `base` and the network it holds, on the CPU; without scene
+/// `left_out`, when given, to learn that scene again.
 fn load_model(base: &Path, left_out: Option<&str>) -> anyhow::Result<(ModelDir, MultiSceneNet)> {
     let dir = ModelDir::new(base);
     let loaded = match left_out {
