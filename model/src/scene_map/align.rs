@@ -68,7 +68,7 @@ impl Default for AlignmentOptions {
             search_deg: 14.0,
             search_step_deg: 2.0,
             starts: 6,
-            retrieved_views: 16,
+            retrieved_views: 48,
             min_correlation: 0.25,
             min_correlation_hypothesis: 0.35,
             min_correlation_far: 0.45,
@@ -517,9 +517,10 @@ pub fn align(
 /// Aligns `query` to `map` from many rough starts: the search around each of the network's
 /// other hypotheses (`support.hypotheses`) and each keyframe of the map; the best turns of
 /// them all are refined on the coarsest level and ranked again by how well they correlate
-/// there, and full descents start from the best of those (as many as
-/// [`AlignmentOptions::starts`]). For a query whose solver pose does not align; `None` when
-/// no start sees enough of the map.
+/// there and on the next finer level, and full descents start from the best of those (as
+/// many as [`AlignmentOptions::starts`]); then from the views of the map most like the query
+/// ([`AlignmentOptions::retrieved_views`]), climbed, searched and ranked the same way. For
+/// a query whose solver pose does not align; `None` when no start sees enough of the map.
 pub fn relocalize(
     map: &SceneMap,
     query: &Query,
@@ -547,8 +548,10 @@ pub fn relocalize(
         refined.into_iter().take(keep).map(|(_, pose)| pose)
     };
     // The search's score is coarse: a start in the right basin often ranks below a dozen
-    // wrong ones until a few steps of descent have pulled it in (docs/scene-map.md).
-    let from_network = refine_all(turns, options.starts.max(1));
+    // wrong ones until a few steps of descent have pulled it in, on the coarsest level and
+    // then on the next finer one (docs/scene-map.md).
+    let refined: Vec<WorldToCamera> = refine_all(turns, NETWORK_RANKED_FINER).collect();
+    let from_network = ranked_finer(map, query, refined, options.starts.max(1), options);
     // The views of the map most like the query have their own descents: ranked with the
     // rest, their wrong ones would crowd out the network's right ones, and vice versa.
     let retrieved: Vec<(f64, WorldToCamera)> = if options.retrieved_views > 0 {
@@ -558,9 +561,44 @@ pub fn relocalize(
     } else {
         Vec::new()
     };
-    let best = from_network.chain(refine_all(retrieved, RETRIEVED_DESCENTS));
-    descend_from(map, query, best, support, options)
+    // Climbed views that look alike on thumbnails and on the coarsest level (the same wall
+    // from half a metre nearer, say) part on the next finer one: of 48 climbed views, the
+    // start in the truth's basin ranked 1st-3rd there where the coarsest level put it
+    // 10th-21st (docs/scene-map.md).
+    let refined_views: Vec<WorldToCamera> = refine_all(retrieved, RETRIEVED_RANKED_FINER).collect();
+    let from_views = ranked_finer(map, query, refined_views, RETRIEVED_DESCENTS, options);
+    descend_from(map, query, from_network.into_iter().chain(from_views), support, options)
 }
+
+/// `poses` descended on the level below the coarsest and ranked by their brightness
+/// correlation there, the best `keep` (in their given order for a query of one level).
+fn ranked_finer(
+    map: &SceneMap,
+    query: &Query,
+    poses: Vec<WorldToCamera>,
+    keep: usize,
+    options: &AlignmentOptions,
+) -> Vec<WorldToCamera> {
+    let Some(finer) = query.coarsest().0.checked_sub(1) else {
+        return poses.into_iter().take(keep).collect();
+    };
+    let level = &query.levels[finer];
+    let mut ranked: Vec<(f64, WorldToCamera)> = poses
+        .into_iter()
+        .filter_map(|pose| {
+            let (pose, sums) =
+                descend_level(map, level, pose, min_points(options, finer), 1, options)?;
+            Some((correlation(&sums.pairs), pose))
+        })
+        .collect();
+    ranked.sort_by(|a, b| b.0.total_cmp(&a.0));
+    ranked.into_iter().take(keep).map(|(_, pose)| pose).collect()
+}
+
+/// Refined turns of the network's hypotheses and the keyframes, and climbed views of the
+/// map, that [`relocalize`] ranks again on the level below the coarsest.
+const NETWORK_RANKED_FINER: usize = 12;
+const RETRIEVED_RANKED_FINER: usize = 24;
 
 /// Full descents [`relocalize`] starts from the views of the map most like the query.
 const RETRIEVED_DESCENTS: usize = 3;

@@ -42,7 +42,7 @@ pub struct EvalArgs {
     #[arg(long)]
     min_correlation: Option<f64>,
     /// Views of the scene map tried as starts when the solver's pose does not align (default:
-    /// the service's, 16; 0: none, as before they existed).
+    /// the service's, 48; 0: none, as before they existed).
     #[arg(long)]
     retrieved_views: Option<usize>,
     /// Ignore the scene's photometric map: report the solver's poses under its own checks.
