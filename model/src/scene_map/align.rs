@@ -570,8 +570,10 @@ pub fn relocalize(
     descend_from(map, query, from_network.into_iter().chain(from_views), support, options)
 }
 
-/// `poses` descended on the level below the coarsest and ranked by their brightness
-/// correlation there, the best `keep` (in their given order for a query of one level).
+/// The best `keep` of `poses` by the brightness correlation a descent from each reaches on
+/// the level below the coarsest (in their given order for a query of one level). The poses
+/// are returned as given: full descents from where the finer level had moved them landed
+/// 6-10 cm off on two frames of base room a3 that the given poses align to the truth.
 fn ranked_finer(
     map: &SceneMap,
     query: &Query,
@@ -586,7 +588,7 @@ fn ranked_finer(
     let mut ranked: Vec<(f64, WorldToCamera)> = poses
         .into_iter()
         .filter_map(|pose| {
-            let (pose, sums) =
+            let (_, sums) =
                 descend_level(map, level, pose, min_points(options, finer), 1, options)?;
             Some((correlation(&sums.pairs), pose))
         })
