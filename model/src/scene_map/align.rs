@@ -540,17 +540,17 @@ pub fn relocalize(
     turns.sort_by(|a, b| b.0.total_cmp(&a.0));
     turns.truncate(options.starts.max(1) * PRE_RANKED_PER_START);
     let refine_all = |turns: Vec<(f64, WorldToCamera)>, keep: usize| {
-        let mut refined: Vec<(f64, WorldToCamera)> = turns
-            .into_iter()
-            .filter_map(|(_, turn)| refine_coarsest(map, level, turn, min_points, options))
-            .collect();
-        refined.sort_by(|a, b| b.0.total_cmp(&a.0));
-        refined.into_iter().take(keep).map(|(_, pose)| pose)
+        best_first(
+            turns
+                .into_iter()
+                .filter_map(|(_, turn)| refine_coarsest(map, level, turn, min_points, options)),
+            keep,
+        )
     };
     // The search's score is coarse: a start in the right basin often ranks below a dozen
     // wrong ones until a few steps of descent have pulled it in, on the coarsest level and
     // then on the next finer one (docs/scene-map.md).
-    let refined: Vec<WorldToCamera> = refine_all(turns, NETWORK_RANKED_FINER).collect();
+    let refined = refine_all(turns, NETWORK_RANKED_FINER);
     let from_network = ranked_finer(map, query, refined, options.starts.max(1), options);
     // The views of the map most like the query have their own descents: ranked with the
     // rest, their wrong ones would crowd out the network's right ones, and vice versa.
@@ -565,7 +565,7 @@ pub fn relocalize(
     // from half a metre nearer, say) part on the next finer one: of 48 climbed views, the
     // start in the truth's basin ranked 1st-3rd there where the coarsest level put it
     // 10th-21st (docs/scene-map.md).
-    let refined_views: Vec<WorldToCamera> = refine_all(retrieved, RETRIEVED_RANKED_FINER).collect();
+    let refined_views = refine_all(retrieved, RETRIEVED_RANKED_FINER);
     let from_views = ranked_finer(map, query, refined_views, RETRIEVED_DESCENTS, options);
     descend_from(map, query, from_network.into_iter().chain(from_views), support, options)
 }
@@ -577,29 +577,36 @@ pub fn relocalize(
 fn ranked_finer(
     map: &SceneMap,
     query: &Query,
-    poses: Vec<WorldToCamera>,
+    poses: impl Iterator<Item = WorldToCamera>,
     keep: usize,
     options: &AlignmentOptions,
 ) -> Vec<WorldToCamera> {
     let Some(finer) = query.coarsest().0.checked_sub(1) else {
-        return poses.into_iter().take(keep).collect();
+        return poses.take(keep).collect();
     };
     let level = &query.levels[finer];
-    let mut ranked: Vec<(f64, WorldToCamera)> = poses
-        .into_iter()
-        .filter_map(|pose| {
-            let (_, sums) =
-                descend_level(map, level, pose, min_points(options, finer), 1, options)?;
-            Some((correlation(&sums.pairs), pose))
-        })
-        .collect();
-    ranked.sort_by(|a, b| b.0.total_cmp(&a.0));
-    ranked.into_iter().take(keep).map(|(_, pose)| pose).collect()
+    let scored = poses.filter_map(|pose| {
+        let (_, sums) = descend_level(map, level, pose, min_points(options, finer), 1, options)?;
+        Some((correlation(&sums.pairs), pose))
+    });
+    best_first(scored, keep).collect()
 }
 
-/// Refined turns of the network's hypotheses and the keyframes, and climbed views of the
-/// map, that [`relocalize`] ranks again on the level below the coarsest.
+/// The poses of the `keep` highest scores, best first; the sort is stable, so ties keep
+/// the given order.
+fn best_first(
+    scored: impl Iterator<Item = (f64, WorldToCamera)>,
+    keep: usize,
+) -> impl Iterator<Item = WorldToCamera> {
+    let mut scored: Vec<(f64, WorldToCamera)> = scored.collect();
+    scored.sort_by(|a, b| b.0.total_cmp(&a.0));
+    scored.into_iter().take(keep).map(|(_, pose)| pose)
+}
+
+/// Refined turns of the network's hypotheses and the keyframes that [`relocalize`] ranks
+/// again on the level below the coarsest.
 const NETWORK_RANKED_FINER: usize = 12;
+/// Refined turns of the climbed views of the map that [`relocalize`] ranks again there.
 const RETRIEVED_RANKED_FINER: usize = 24;
 
 /// Full descents [`relocalize`] starts from the views of the map most like the query.
