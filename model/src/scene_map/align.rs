@@ -554,19 +554,26 @@ pub fn relocalize(
     let from_network = ranked_finer(map, query, refined, options.starts.max(1), options);
     // The views of the map most like the query have their own descents: ranked with the
     // rest, their wrong ones would crowd out the network's right ones, and vice versa.
-    let retrieved: Vec<(f64, WorldToCamera)> = if options.retrieved_views > 0 {
+    // They are found only once the network's descents have not settled: the climbs and
+    // their finer ranking take seconds.
+    let from_views = std::iter::once_with(|| {
+        if options.retrieved_views == 0 {
+            return Vec::new();
+        }
         let finest = &query.levels[0];
         let views = map.views().starts(map, &finest.image, &finest.k, options.retrieved_views);
-        views.iter().flat_map(|view| search_turns(map, level, view, &search, min_points)).collect()
-    } else {
-        Vec::new()
-    };
-    // Climbed views that look alike on thumbnails and on the coarsest level (the same wall
-    // from half a metre nearer, say) part on the next finer one: of 48 climbed views, the
-    // start in the truth's basin ranked 1st-3rd there where the coarsest level put it
-    // 10th-21st (docs/scene-map.md).
-    let refined_views = refine_all(retrieved, RETRIEVED_RANKED_FINER);
-    let from_views = ranked_finer(map, query, refined_views, RETRIEVED_DESCENTS, options);
+        let retrieved = views
+            .iter()
+            .flat_map(|view| search_turns(map, level, view, &search, min_points))
+            .collect();
+        // Climbed views that look alike on thumbnails and on the coarsest level (the same
+        // wall from half a metre nearer, say) part on the next finer one: of 48 climbed
+        // views, the start in the truth's basin ranked 1st-3rd there where the coarsest
+        // level put it 10th-21st (docs/scene-map.md).
+        let refined_views = refine_all(retrieved, RETRIEVED_RANKED_FINER);
+        ranked_finer(map, query, refined_views, RETRIEVED_DESCENTS, options)
+    })
+    .flatten();
     descend_from(map, query, from_network.into_iter().chain(from_views), support, options)
 }
 
