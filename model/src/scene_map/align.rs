@@ -121,6 +121,8 @@ impl Alignment {
 
 /// One pyramid level: image, its gradients and intrinsics.
 struct Level {
+    /// 0 at the map's scale, 1 once blurred and halved, ...
+    depth: usize,
     image: GrayImage,
     gx: GrayImage,
     gy: GrayImage,
@@ -157,7 +159,7 @@ fn pyramid(image: &GrayImage, k: &Intrinsics, focal_px: f64, levels: usize) -> V
             k = resized(&k, 0.5);
         }
         let (gx, gy) = image.sobel();
-        out.push(Level { image: image.clone(), gx, gy, k });
+        out.push(Level { depth: level, image: image.clone(), gx, gy, k });
     }
     out
 }
@@ -307,7 +309,7 @@ fn accumulate(
     let (uf, vf) = at;
     let k = level.k;
     let observed = f64::from(level.image.bilinear(uf, vf));
-    let expected = f64::from(map.intensity[index]) / 255.0;
+    let expected = f64::from(map.intensity_at(index, level.depth)) / 255.0;
     sums.points += 1;
     sums.pairs.push((observed, expected));
     sums.visible.push((index, uf, vf));

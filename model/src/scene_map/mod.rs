@@ -36,6 +36,7 @@ pub const TENSOR_PREFIX: &str = "map.";
 const POINTS: &str = "map.points";
 const INTENSITY: &str = "map.intensity";
 const DETAIL: &str = "map.detail";
+const INTENSITY_COARSE: &str = "map.intensity_coarse";
 const FOCAL: &str = "map.focal_px";
 const KEYFRAMES: &str = "map.keyframes";
 
@@ -78,6 +79,12 @@ impl Default for MapOptions {
 pub struct SceneMap {
     pub points: Vec<[f32; 3]>,
     pub intensity: Vec<u8>,
+    /// The brightness on the coarser levels of the training image's pyramid (blurred with
+    /// sigma 1 and halved, once and twice, as the alignment's pyramid is), per point: a
+    /// fine texture that the blur takes away (thin lines) leaves a different brightness
+    /// there than at the point's own pixel. Empty in maps written before it existed; then
+    /// every level uses `intensity`.
+    pub intensity_coarse: Vec<[u8; COARSE_LEVELS]>,
     /// Brightness minus its local mean ([`detail_image`]) as 128 + 254 x detail, clamped:
     /// it matches the image only where the pose is right to a pixel or two, so its
     /// correlation is the verdict, while the brightness itself guides the alignment.
@@ -90,6 +97,9 @@ pub struct SceneMap {
     /// by [`relocalize`].
     pub views: LazyViews,
 }
+
+/// Pyramid levels above the map's own scale whose brightness a map stores.
+pub const COARSE_LEVELS: usize = 2;
 
 /// A cache of a map's [`views::ViewBank`], built from the map on first use; it plays no part
 /// in comparing maps (equal maps render equal views).
@@ -112,12 +122,24 @@ impl SceneMap {
     fn views(&self) -> &views::ViewBank {
         self.views.0.get_or_init(|| views::ViewBank::render(self))
     }
+
+    /// Point `index`'s brightness on pyramid level `level` (0: the map's own scale).
+    pub fn intensity_at(&self, index: usize, level: usize) -> u8 {
+        match level
+            .checked_sub(1)
+            .and_then(|l| self.intensity_coarse.get(index).map(|c| c[l.min(COARSE_LEVELS - 1)]))
+        {
+            Some(coarse) => coarse,
+            None => self.intensity[index],
+        }
+    }
 }
 
 /// A candidate point: world position, brightness, gradient.
 struct Sample {
     point: [f32; 3],
     intensity: u8,
+    intensity_coarse: [u8; COARSE_LEVELS],
     detail: u8,
     gradient: f32,
 }
@@ -157,6 +179,7 @@ impl SceneMap {
                 return Ok(SceneMap {
                     points: kept.iter().map(|&i| samples[i].point).collect(),
                     intensity: kept.iter().map(|&i| samples[i].intensity).collect(),
+                    intensity_coarse: kept.iter().map(|&i| samples[i].intensity_coarse).collect(),
                     detail: kept.iter().map(|&i| samples[i].detail).collect(),
                     focal_px,
                     keyframes,
@@ -185,6 +208,14 @@ impl SceneMap {
             (POINTS.to_string(), Tensor::from_vec(flat, (n, 3), device)?),
             (INTENSITY.to_string(), Tensor::from_vec(self.intensity.clone(), n, device)?),
             (DETAIL.to_string(), Tensor::from_vec(self.detail.clone(), n, device)?),
+            (
+                INTENSITY_COARSE.to_string(),
+                Tensor::from_vec(
+                    self.intensity_coarse.iter().flatten().copied().collect(),
+                    (self.intensity_coarse.len(), COARSE_LEVELS),
+                    device,
+                )?,
+            ),
             (FOCAL.to_string(), Tensor::from_vec(vec![self.focal_px], 1, device)?),
             (
                 KEYFRAMES.to_string(),
@@ -200,6 +231,8 @@ impl SceneMap {
         origin: &Path,
     ) -> Result<Option<SceneMap>, Error> {
         let parts = [POINTS, INTENSITY, DETAIL, FOCAL, KEYFRAMES].map(|name| tensors.remove(name));
+        // Optional: maps written before it existed use `intensity` on every level.
+        let coarse = tensors.remove(INTENSITY_COARSE);
         let stray = tensors.keys().find(|k| k.starts_with(TENSOR_PREFIX)).cloned();
         if let Some(name) = stray {
             return Err(Error::bad_file(origin, format!("unexpected map tensor {name}")));
@@ -227,6 +260,18 @@ impl SceneMap {
                 return Err(bad(format!("{name} is {dtype:?} {dims:?}, expected u8 [{n}]")));
             }
         }
+        let intensity_coarse = match coarse {
+            None => Vec::new(),
+            Some(t) if t.dims() == [n, COARSE_LEVELS] && t.dtype() == DType::U8 => {
+                t.to_vec2::<u8>()?.into_iter().map(|row| std::array::from_fn(|l| row[l])).collect()
+            }
+            Some(t) => {
+                let (dtype, dims) = (t.dtype(), t.dims());
+                return Err(bad(format!(
+                    "{INTENSITY_COARSE} is {dtype:?} {dims:?}, expected u8 [{n}, {COARSE_LEVELS}]"
+                )));
+            }
+        };
         if focal.dims() != [1] || focal.dtype() != DType::F32 {
             return Err(bad("map.focal_px must be one f32".into()));
         }
@@ -249,6 +294,7 @@ impl SceneMap {
         Ok(Some(SceneMap {
             points,
             intensity: intensity.to_vec1::<u8>()?,
+            intensity_coarse,
             detail: detail.to_vec1::<u8>()?,
             focal_px,
             keyframes,
@@ -292,6 +338,8 @@ fn frame_samples(frame: &Frame, options: &MapOptions) -> Result<Vec<Sample>, Err
     let depth = frame.load_depth()?;
     let half = GrayImage::from_rgb(&rgb).half();
     let detail = detail_image(&half);
+    let mut coarse = vec![half.blurred(1.0).half()];
+    coarse.push(coarse[0].blurred(1.0).half());
     let (gx, gy) = half.sobel();
     let k = frame.intrinsics;
     const BLOCK: usize = 4;
@@ -363,9 +411,19 @@ fn frame_samples(frame: &Frame, options: &MapOptions) -> Result<Vec<Sample>, Err
         let camera = k.unproject(2.0 * x as f64 + 0.5, 2.0 * y as f64 + 0.5, f64::from(z));
         let world = frame.pose * camera;
         let i = y * half.width + x;
+        // Pixel x of a level is centred at 2x + 0.5 on the level below (`GrayImage::half`).
+        let intensity_coarse = std::array::from_fn(|l| {
+            let scale = (1u32 << (l + 1)) as f32;
+            let offset = (scale - 1.0) / 2.0;
+            let level = &coarse[l];
+            let u = ((x as f32 - offset) / scale).clamp(0.0, level.width as f32 - 1.001);
+            let v = ((y as f32 - offset) / scale).clamp(0.0, level.height as f32 - 1.001);
+            to_byte(level.bilinear(u, v))
+        });
         samples.push(Sample {
             point: [world.x as f32, world.y as f32, world.z as f32],
-            intensity: (half.data[i] * 255.0).round().clamp(0.0, 255.0) as u8,
+            intensity: to_byte(half.data[i]),
+            intensity_coarse,
             detail: encode_detail(detail.data[i]),
             gradient,
         });
@@ -439,6 +497,11 @@ pub fn detail_image(image: &GrayImage) -> GrayImage {
     let mean = image.blurred(2.0);
     let data = image.data.iter().zip(&mean.data).map(|(v, m)| v - m).collect();
     GrayImage { width: image.width, height: image.height, data }
+}
+
+/// A brightness in 0..1 as 0..=255.
+fn to_byte(value: f32) -> u8 {
+    (value * 255.0).round().clamp(0.0, 255.0) as u8
 }
 
 fn encode_detail(detail: f32) -> u8 {
