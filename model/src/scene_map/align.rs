@@ -155,7 +155,7 @@ fn pyramid(image: &GrayImage, k: &Intrinsics, focal_px: f64, levels: usize) -> V
             if image.width < 16 || image.height < 16 {
                 break;
             }
-            image = image.blurred(1.0).half();
+            image = image.pyramid_down();
             k = resized(&k, 0.5);
         }
         let (gx, gy) = image.sobel();

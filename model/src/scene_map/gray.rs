@@ -25,6 +25,12 @@ impl GrayImage {
         self.data[y * self.width + x]
     }
 
+    /// The next level of a pyramid: blurred (sigma 1), then halved. The alignment's pyramid
+    /// and the map's brightness per level are both made by it, so that they agree.
+    pub fn pyramid_down(&self) -> GrayImage {
+        self.blurred(1.0).half()
+    }
+
     /// Each pixel the mean of a 2x2 block: pixel x of the result is centred at 2x + 0.5 here.
     pub fn half(&self) -> GrayImage {
         let (width, height) = (self.width / 2, self.height / 2);

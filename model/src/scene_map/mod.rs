@@ -338,8 +338,8 @@ fn frame_samples(frame: &Frame, options: &MapOptions) -> Result<Vec<Sample>, Err
     let depth = frame.load_depth()?;
     let half = GrayImage::from_rgb(&rgb).half();
     let detail = detail_image(&half);
-    let mut coarse = vec![half.blurred(1.0).half()];
-    coarse.push(coarse[0].blurred(1.0).half());
+    let mut coarse = vec![half.pyramid_down()];
+    coarse.push(coarse[0].pyramid_down());
     let (gx, gy) = half.sobel();
     let k = frame.intrinsics;
     const BLOCK: usize = 4;
