@@ -17,7 +17,7 @@ use crate::net::InferenceNet;
 use crate::pose::metrics::{PoseError, Summary, Threshold, median, pose_error, summarize};
 use crate::pose::{
     CameraPose, Correspondences, HypothesisOptions, NotLocalizedReason, PoseEstimate,
-    RansacOptions, Verdict, ranked_hypotheses, solve_pose,
+    RansacOptions, Verdict, WorldToCamera, ranked_hypotheses, solve_pose,
 };
 use crate::scene_map::{AlignmentOptions, GrayImage, Query, SceneMap, Support, align, relocalize};
 
@@ -70,6 +70,10 @@ pub struct AlignmentCheck {
     pub start: AlignmentStart,
     /// How far the aligned camera is from the solver's pose (metres), when there was one.
     pub shift_m: Option<f64>,
+    /// The aligned pose whatever the verdict, for the evaluation's report of how far a
+    /// refused pose was from the truth; never reported as a pose.
+    #[serde(skip)]
+    pub pose: Option<WorldToCamera>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -331,6 +335,7 @@ pub fn check_with_map(
         points: aligned.points,
         start,
         shift_m: candidate.map(|c| (aligned.pose.centre() - c.centre()).norm()),
+        pose: Some(aligned.pose),
     };
     estimate.verdict = if let Some(rival) = aligned.rival {
         Verdict::NotLocalized {
@@ -397,7 +402,20 @@ pub struct FrameResult {
     /// The map's check, for scenes with a map (absent in files written before maps).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub alignment: Option<AlignmentCheck>,
+    /// Why a frame was not localized, and how far the pose the map refused was from the
+    /// truth: whether the verdict's thresholds refuse right poses or wrong ones (absent in
+    /// files written before it and for localized frames).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refused: Option<Refusal>,
     pub time_ms: f64,
+}
+
+/// A frame the verdict did not localize.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Refusal {
+    pub reason: NotLocalizedReason,
+    /// The error of the best aligned pose, when the map aligned one.
+    pub aligned_error: Option<PoseError>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -428,12 +446,23 @@ pub fn evaluate(
             None => None,
         };
         let time_ms = started.elapsed().as_secs_f64() * 1e3;
+        let refused = match &estimate.verdict {
+            Verdict::Localized => None,
+            Verdict::NotLocalized { reason } => Some(Refusal {
+                reason: reason.clone(),
+                aligned_error: alignment.and_then(|a| a.pose).map(|pose| {
+                    let camera_to_world = CameraPose::from_world_to_camera(&pose).isometry();
+                    pose_error(&camera_to_world, &frame.pose)
+                }),
+            }),
+        };
         let result = FrameResult {
             frame: frame.color_path.display().to_string(),
             error: estimate.pose.as_ref().map(|p| pose_error(&p.isometry(), &frame.pose)),
             inliers: estimate.inliers,
             median_cell_error_m: cell_error(scene.net, frame, &prediction)?,
             alignment,
+            refused,
             time_ms,
         };
         on_frame(index, &result);

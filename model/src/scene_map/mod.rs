@@ -13,6 +13,7 @@
 //! map was sampled at (its focal length times [`SceneMap::focal_px`] over the query's).
 
 mod align;
+mod depth;
 mod gray;
 mod views;
 
@@ -21,15 +22,15 @@ use std::path::Path;
 use std::sync::OnceLock;
 
 use candle_core::{DType, Device, Tensor};
-use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
 pub use align::{Alignment, AlignmentOptions, Query, Support, align, relocalize};
 pub use gray::GrayImage;
 
 use crate::Error;
-use crate::dataset::{DepthMap, Frame};
+use crate::dataset::Frame;
 use crate::pose::WorldToCamera;
+use depth::{CLEAN_NOISE_M, NoisyDepth, Surface, surface_depth};
 
 /// Tensor names in a scene blob (all under [`TENSOR_PREFIX`]).
 pub const TENSOR_PREFIX: &str = "map.";
@@ -56,9 +57,10 @@ pub struct MapOptions {
     /// solver's pose does not align.
     pub max_keyframes: usize,
     /// Where a frame's depth is noisy, place each point on a plane fitted to the readings
-    /// around it ([`surface_depth`]) instead of the mean of its own four (off by default
-    /// until measured on every room: docs/scene-map.md).
-    pub fit_noisy_depth: bool,
+    /// around it, then at the depth the neighbouring frames' readings agree on
+    /// ([`depth`]), instead of the mean of its own four; frames of clean depth are sampled
+    /// as without it (docs/scene-map.md, "Noisy depth").
+    pub refine_noisy_depth: bool,
 }
 
 impl Default for MapOptions {
@@ -69,7 +71,7 @@ impl Default for MapOptions {
             voxel_m: 0.02,
             max_points: 100_000,
             max_keyframes: 64,
-            fit_noisy_depth: false,
+            refine_noisy_depth: true,
         }
     }
 }
@@ -142,6 +144,9 @@ struct Sample {
     intensity_coarse: [u8; COARSE_LEVELS],
     detail: u8,
     gradient: f32,
+    /// Set where the frame's depth is noisy: the point is then moved along its ray by
+    /// [`depth::refine_noisy_samples`].
+    noisy_depth: Option<NoisyDepth>,
 }
 
 impl SceneMap {
@@ -155,10 +160,11 @@ impl SceneMap {
             .first()
             .ok_or_else(|| Error::InvalidInput("a scene map needs training frames".into()))?;
         let focal_px = (first.intrinsics.fx / 2.0) as f32;
-        let per_frame: Vec<Vec<Sample>> = chosen
+        let mut per_frame: Vec<Vec<Sample>> = chosen
             .par_iter()
             .map(|frame| frame_samples(frame, options))
             .collect::<Result<_, _>>()?;
+        depth::refine_noisy_samples(&chosen, &mut per_frame)?;
         let samples: Vec<Sample> = per_frame.into_iter().flatten().collect();
         let keyframe_step = frames.len().div_ceil(options.max_keyframes.max(1)).max(1);
         // Stored as f32: keep exactly what a blob will hold.
@@ -371,7 +377,7 @@ fn frame_samples(frame: &Frame, options: &MapOptions) -> Result<Vec<Sample>, Err
             let mean = 0.25 * depths.iter().sum::<f32>();
             depths.sort_by(f32::total_cmp);
             let surface = options
-                .fit_noisy_depth
+                .refine_noisy_depth
                 .then(|| surface_depth(&depth, x, y, 0.5 * (depths[1] + depths[2])))
                 .flatten();
             candidates.push((x, y, gradient, depths, mean, surface));
@@ -390,14 +396,17 @@ fn frame_samples(frame: &Frame, options: &MapOptions) -> Result<Vec<Sample>, Err
     for (x, y, gradient, depths, mean, surface) in candidates {
         // The four on one surface (on a depth edge the brightness mixes two surfaces).
         let noisy = noise_at_one_metre.map_or(0.0, |n| n * depths[1] * depths[1]);
-        let z = match surface {
+        let pixel = (2.0 * x as f64 + 0.5, 2.0 * y as f64 + 0.5);
+        let (z, noisy_depth) = match surface {
             // Noisy readings: the plane's depth, each of the four within what the noise
-            // about it allows.
+            // about it allows; refined later with the neighbouring frames' readings.
             Some(Surface { depth: z, noise }) if noisy > CLEAN_NOISE_M => {
                 if depths.iter().any(|d| (d - z).abs() > 0.015 * z + 0.005 + 3.0 * noise) {
                     continue;
                 }
-                z
+                let sensor = f64::from(noise_at_one_metre.unwrap_or(0.0));
+                let refine = NoisyDepth { pixel, depth: f64::from(z), noise_at_one_metre: sensor };
+                (z, Some(refine))
             }
             // Clean ones: their own mean is exact, and a plane only adds the bias of a
             // curved surface.
@@ -405,11 +414,10 @@ fn frame_samples(frame: &Frame, options: &MapOptions) -> Result<Vec<Sample>, Err
                 if depths[3] > depths[0] * 1.03 + 0.01 {
                     continue;
                 }
-                mean
+                (mean, None)
             }
         };
-        let camera = k.unproject(2.0 * x as f64 + 0.5, 2.0 * y as f64 + 0.5, f64::from(z));
-        let world = frame.pose * camera;
+        let world = frame.pose * k.unproject(pixel.0, pixel.1, f64::from(z));
         let i = y * half.width + x;
         // Pixel x of a level is centred at 2x + 0.5 on the level below (`GrayImage::half`).
         let intensity_coarse = std::array::from_fn(|l| {
@@ -426,69 +434,10 @@ fn frame_samples(frame: &Frame, options: &MapOptions) -> Result<Vec<Sample>, Err
             intensity_coarse,
             detail: encode_detail(detail.data[i]),
             gradient,
+            noisy_depth,
         });
     }
     Ok(samples)
-}
-
-/// Half the side of the window of full-resolution depth readings that [`surface_depth`]
-/// fits a plane to.
-const SURFACE_RADIUS: i64 = 4;
-
-/// Readings whose sensor noise there (the frame's, at the readings' depth) is under this
-/// (metres) are clean: a pixel's own four are used as they are. A sensor whose noise is
-/// 1 cm at 1 m passes it within about half a metre.
-const CLEAN_NOISE_M: f32 = 0.003;
-
-/// The surface under a half-resolution pixel: its depth at the pixel's centre and the
-/// noise of the readings about it (a standard deviation from their median distance to it,
-/// metres, so that the few readings of another surface in the window do not count).
-struct Surface {
-    depth: f32,
-    noise: f32,
-}
-
-/// The surface at the centre of half-resolution pixel (x, y), from a plane fitted to the
-/// readings around it that lie near `centre` (the median of its own four): depth sensors'
-/// noise is mostly independent from pixel to pixel and grows with depth squared, so a
-/// single reading 3 m away can be off by decimetres, while a plane through a few dozen of
-/// them is off by centimetres. Inverse depth is fitted, which is exactly linear in the
-/// pixel coordinates on a plane. `None` with too few readings for a fit.
-fn surface_depth(depth: &DepthMap, x: usize, y: usize, centre: f32) -> Option<Surface> {
-    let (cu, cv) = (2 * x as i64, 2 * y as i64);
-    let near = 0.06 * centre + 0.01;
-    let mut readings = Vec::with_capacity((4 * SURFACE_RADIUS * SURFACE_RADIUS) as usize);
-    for v in cv - SURFACE_RADIUS + 1..=cv + SURFACE_RADIUS {
-        for u in cu - SURFACE_RADIUS + 1..=cu + SURFACE_RADIUS {
-            if let Some(d) = depth.get(u, v).filter(|d| *d > 0.0 && (d - centre).abs() <= near) {
-                // Offsets from the half-resolution pixel's centre, (2x + 0.5, 2y + 0.5).
-                readings.push((Vector3::new(1.0, u as f64 - 0.5, v as f64 - 0.5), d));
-            }
-        }
-    }
-    if readings.len() < 12 {
-        return None;
-    }
-    let offset = Vector3::new(0.0, cu as f64, cv as f64);
-    let (mut normal, mut rhs) = (Matrix3::<f64>::zeros(), Vector3::<f64>::zeros());
-    for (row, d) in &mut readings {
-        *row -= offset;
-        normal += *row * row.transpose();
-        rhs += *row / f64::from(*d);
-    }
-    let plane = normal.cholesky()?.solve(&rhs);
-    if plane[0] <= 0.0 {
-        return None;
-    }
-    let mut residuals: Vec<f64> = readings
-        .iter()
-        .map(|(row, d)| (f64::from(*d) - 1.0 / row.dot(&plane).max(1e-6)).abs())
-        .collect();
-    residuals.sort_by(f64::total_cmp);
-    Some(Surface {
-        depth: (1.0 / plane[0]) as f32,
-        noise: (1.4826 * residuals[residuals.len() / 2]) as f32,
-    })
 }
 
 /// Brightness minus its local mean (Gaussian of sigma 2 pixels): what is left of an image
@@ -524,66 +473,4 @@ fn strongest_per_voxel(samples: &[Sample], voxel: f32) -> Vec<usize> {
     let mut kept: Vec<usize> = best.into_values().collect();
     kept.sort_unstable();
     kept
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// A 32 x 32 depth image of a tilted plane about 3 m away, plus noise of `sigma`.
-    fn plane(sigma: f32) -> (DepthMap, impl Fn(f64, f64) -> f64) {
-        let truth = |u: f64, v: f64| 1.0 / (0.33 + 0.001 * u - 0.0005 * v);
-        let mut state = 0x2545_f491_u32;
-        let mut uniform = move || {
-            state ^= state << 13;
-            state ^= state >> 17;
-            state ^= state << 5;
-            state as f32 / u32::MAX as f32
-        };
-        let metres = (0..32 * 32)
-            .map(|i| {
-                let normal: f32 = (0..4).map(|_| uniform()).sum::<f32>() - 2.0;
-                truth((i % 32) as f64, (i / 32) as f64) as f32 + sigma * 1.732 * normal
-            })
-            .collect();
-        (DepthMap { width: 32, height: 32, metres }, truth)
-    }
-
-    #[test]
-    fn a_plane_through_noisy_readings_is_centimetres_off_where_a_reading_is_decimetres() {
-        let (depth, truth) = plane(0.09);
-        let (mut fitted, mut raw) = (0.0, 0.0);
-        for (x, y) in [(4, 4), (6, 9), (10, 5), (11, 11)] {
-            let centre = truth(2.0 * x as f64 + 0.5, 2.0 * y as f64 + 0.5);
-            // The fit starts from one noisy reading, as a sample's own are.
-            let reading = depth.get(2 * x as i64, 2 * y as i64).unwrap();
-            let surface = surface_depth(&depth, x, y, reading).unwrap();
-            fitted += (f64::from(surface.depth) - centre).abs() / 4.0;
-            raw += (f64::from(reading) - centre).abs() / 4.0;
-            assert!((surface.noise - 0.09).abs() < 0.03, "noise {}", surface.noise);
-        }
-        assert!(fitted < 0.03 && fitted < raw / 2.0, "fitted {fitted} m, raw {raw} m");
-
-        let (clean, truth) = plane(0.0);
-        let surface = surface_depth(&clean, 7, 7, truth(14.5, 14.5) as f32).unwrap();
-        assert!((f64::from(surface.depth) - truth(14.5, 14.5)).abs() < 1e-4);
-        assert!(surface.noise < 1e-4);
-    }
-
-    #[test]
-    fn readings_of_another_surface_are_left_out_of_the_plane() {
-        let (mut depth, truth) = plane(0.0);
-        // Columns 16 and right are a wall 1 m nearer.
-        for (i, d) in depth.metres.iter_mut().enumerate() {
-            if i % 32 >= 16 {
-                *d -= 1.0;
-            }
-        }
-        let centre = truth(14.5, 14.5);
-        let surface = surface_depth(&depth, 7, 7, centre as f32).unwrap();
-        assert!((f64::from(surface.depth) - centre).abs() < 1e-3, "{}", surface.depth);
-        // Too few readings left of a hole.
-        depth.metres.iter_mut().for_each(|d| *d = f32::NAN);
-        assert!(surface_depth(&depth, 7, 7, centre as f32).is_none());
-    }
 }

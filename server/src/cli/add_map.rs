@@ -21,10 +21,10 @@ pub struct AddMapArgs {
     /// Scene name in the model; default: the folder's name.
     #[arg(long)]
     name: Option<String>,
-    /// Where the depth is noisy, place points on planes fitted to the readings around them
-    /// (docs/scene-map.md).
+    /// Keep each point at its own frame's readings even where the depth is noisy (maps as
+    /// sampled before session 12; docs/scene-map.md, "Noisy depth").
     #[arg(long)]
-    fit_noisy_depth: bool,
+    raw_depth: bool,
 }
 
 pub fn run(args: &AddMapArgs) -> anyhow::Result<()> {
@@ -33,7 +33,7 @@ pub fn run(args: &AddMapArgs) -> anyhow::Result<()> {
     let scene = net.scene_index(&name)?;
     let started = Instant::now();
     let frames = Dataset::open(&args.scene, Split::Train)?.frames;
-    let options = MapOptions { fit_noisy_depth: args.fit_noisy_depth, ..MapOptions::default() };
+    let options = MapOptions { refine_noisy_depth: !args.raw_depth, ..MapOptions::default() };
     let map = SceneMap::build(&frames, &options)?;
     dir.save_scene(&net, scene, Some(&map), &args.scene)?;
     println!(
