@@ -345,6 +345,11 @@ pub fn check_with_map(
                 rival_distance_m: rival.distance_m,
             },
         }
+    } else if aligned.points < aligned.required_points {
+        // Too little of the map in view for a pose that the image alone has to carry.
+        Verdict::NotLocalized {
+            reason: NotLocalizedReason::MapNotVisible { required: aligned.required_points },
+        }
     } else if !aligned.trusted() {
         Verdict::NotLocalized {
             reason: NotLocalizedReason::ImageMismatch {

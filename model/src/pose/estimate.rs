@@ -80,7 +80,8 @@ pub enum NotLocalizedReason {
         median_sigma_m: f64,
         limit_m: f64,
     },
-    /// Too few of the scene map's points are in view at the solver's pose to check it.
+    /// Too few of the scene map's points are in view to check a pose (at the solver's pose,
+    /// or at an aligned pose far from every pose the network supports, which needs more).
     MapNotVisible {
         required: usize,
     },

@@ -25,6 +25,11 @@ pub struct AlignmentOptions {
     pub iterations: usize,
     /// Fewest visible map points for an alignment (at the finest level).
     pub min_points: usize,
+    /// Fewest for a pose near none of the network's ([`AlignmentOptions::min_correlation_far`]):
+    /// a view that shows only a corner of the map can fit a wrong pose well (base room b0:
+    /// 0.79 m off at 0.80 with 1090 points, 0.33 m off at 0.77 with 1733; of 869 right
+    /// poses on the base rooms, none had fewer than 2354; docs/scene-map.md).
+    pub min_points_far: usize,
     /// Before the coarsest level, the start pose is turned about the camera's x and y axes
     /// on a grid of this reach and step (degrees), and the turn whose view correlates best
     /// starts the descent: a solver pose decimetres off shifts the image like a turn of a
@@ -65,6 +70,7 @@ impl Default for AlignmentOptions {
             levels: 3,
             iterations: 20,
             min_points: 1000,
+            min_points_far: 2000,
             search_deg: 14.0,
             search_step_deg: 2.0,
             starts: 6,
@@ -94,6 +100,9 @@ pub struct Alignment {
     pub required: f64,
     /// Visible map points at the finest level.
     pub points: usize,
+    /// The fewest visible points this alignment needs (more for a pose the image alone
+    /// has to carry).
+    pub required_points: usize,
     /// Another pose, distinct from this one, that passed its threshold too (a room that
     /// repeats its structure aligns a view to each copy): then neither is trusted.
     pub rival: Option<Rival>,
@@ -108,9 +117,9 @@ pub struct Rival {
 }
 
 impl Alignment {
-    /// Whether the correlation reaches the threshold.
+    /// Whether the correlation reaches the threshold, with enough of the map in view.
     pub fn passes(&self) -> bool {
-        self.correlation >= self.required
+        self.correlation >= self.required && self.points >= self.required_points
     }
 
     /// Whether the verdict trusts this pose: it passes and no distinct pose passed too.
@@ -481,17 +490,18 @@ pub struct Support<'a> {
 }
 
 impl Support<'_> {
-    /// The threshold for an aligned `pose`: the lowest of the supports near it.
-    fn required(&self, pose: &WorldToCamera, options: &AlignmentOptions) -> f64 {
-        let near =
-            |support: &WorldToCamera| (pose.centre() - support.centre()).norm() <= options.near_m;
-        if self.solver.is_some_and(near) {
-            options.min_correlation
+    /// Sets what `alignment` needs, from the lowest of the supports near its pose: the
+    /// correlation, and for a pose near none of them, more of the map in view.
+    fn judge(&self, alignment: &mut Alignment, options: &AlignmentOptions) {
+        let centre = alignment.pose.centre();
+        let near = |support: &WorldToCamera| (centre - support.centre()).norm() <= options.near_m;
+        (alignment.required, alignment.required_points) = if self.solver.is_some_and(near) {
+            (options.min_correlation, options.min_points)
         } else if self.hypotheses.iter().any(near) {
-            options.min_correlation_hypothesis
+            (options.min_correlation_hypothesis, options.min_points)
         } else {
-            options.min_correlation_far
-        }
+            (options.min_correlation_far, options.min_points_far.max(options.min_points))
+        };
     }
 }
 
@@ -645,7 +655,7 @@ fn descend_from(
     let mut aligned = Vec::new();
     for start in starts {
         let Some(mut alignment) = descend(map, query, start, options) else { continue };
-        alignment.required = support.required(&alignment.pose, options);
+        support.judge(&mut alignment, options);
         aligned.push(alignment);
         let best = answer(&aligned, options)?;
         if best.rival.is_some() || settled(&best) {
@@ -666,7 +676,7 @@ fn descend_from(
         let turns = search_turns(map, level, &shifted, &search, min_points(options, coarsest));
         let Some((_, turn)) = turns.into_iter().next() else { continue };
         let Some(mut alignment) = descend(map, query, turn, options) else { continue };
-        alignment.required = support.required(&alignment.pose, options);
+        support.judge(&mut alignment, options);
         aligned.push(alignment);
         if answer(&aligned, options).is_some_and(|best| best.rival.is_some()) {
             break;
@@ -726,6 +736,7 @@ fn descend(
         // Set by the caller, which knows the poses the network supports.
         required: options.min_correlation_far,
         points: finest.points,
+        required_points: options.min_points,
         rival: None,
     })
 }
@@ -803,6 +814,7 @@ mod tests {
             correlation,
             required: 0.25,
             points: 5000,
+            required_points: 1000,
             rival: None,
         }
     }
@@ -825,5 +837,26 @@ mod tests {
         assert_eq!(answer(&[at(0.0, 0.5), at(0.01, 0.49), at(0.6, 0.2)]).rival, None);
         // None passes: the best match, for the report.
         assert_eq!(answer(&[at(0.0, 0.1), at(0.5, 0.2)]).correlation, 0.2);
+    }
+
+    #[test]
+    fn a_pose_near_no_support_needs_more_of_the_map_in_view() {
+        let options = AlignmentOptions::default();
+        let solver = at(0.0, 0.0).pose;
+        let support = Support { solver: Some(&solver), hypotheses: &[] };
+        let judged = |x: f64, points: usize| {
+            let mut alignment = Alignment { points, ..at(x, 0.8) };
+            support.judge(&mut alignment, &options);
+            alignment
+        };
+        // Near the solver's pose, the view of 1500 points is enough.
+        let near = judged(0.2, 1500);
+        assert_eq!((near.required, near.required_points), (0.25, 1000));
+        assert!(near.passes());
+        // A metre away the image alone has to carry it: the same score and view are not.
+        let far = judged(1.0, 1500);
+        assert_eq!((far.required, far.required_points), (0.45, 2000));
+        assert!(!far.passes());
+        assert!(judged(1.0, 2500).passes());
     }
 }
