@@ -71,9 +71,9 @@ pub struct AlignmentCheck {
     /// How far the aligned camera is from the solver's pose (metres), when there was one.
     pub shift_m: Option<f64>,
     /// The aligned pose whatever the verdict, for the evaluation's report of how far a
-    /// refused pose was from the truth; never reported as a pose.
+    /// refused pose was from the truth; never serialized, never reported as a pose.
     #[serde(skip)]
-    pub pose: Option<WorldToCamera>,
+    pub(crate) aligned_pose: Option<WorldToCamera>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -335,7 +335,7 @@ pub fn check_with_map(
         points: aligned.points,
         start,
         shift_m: candidate.map(|c| (aligned.pose.centre() - c.centre()).norm()),
-        pose: Some(aligned.pose),
+        aligned_pose: Some(aligned.pose),
     };
     estimate.verdict = if let Some(rival) = aligned.rival {
         Verdict::NotLocalized {
@@ -345,7 +345,7 @@ pub fn check_with_map(
                 rival_distance_m: rival.distance_m,
             },
         }
-    } else if aligned.points < aligned.required_points {
+    } else if aligned.correlation >= aligned.required && aligned.points < aligned.required_points {
         // Too little of the map in view for a pose that the image alone has to carry.
         Verdict::NotLocalized {
             reason: NotLocalizedReason::MapNotVisible { required: aligned.required_points },
@@ -455,7 +455,7 @@ pub fn evaluate(
             Verdict::Localized => None,
             Verdict::NotLocalized { reason } => Some(Refusal {
                 reason: reason.clone(),
-                aligned_error: alignment.and_then(|a| a.pose).map(|pose| {
+                aligned_error: alignment.and_then(|a| a.aligned_pose).map(|pose| {
                     let camera_to_world = CameraPose::from_world_to_camera(&pose).isometry();
                     pose_error(&camera_to_world, &frame.pose)
                 }),

@@ -479,7 +479,8 @@ fn search_turns(
 
 /// The poses the network's coordinates support, each lowering the correlation that an
 /// aligned pose near it needs (within [`AlignmentOptions::near_m`]): the network's
-/// agreement is evidence too. A pose near none needs [`AlignmentOptions::min_correlation_far`].
+/// agreement is evidence too. A pose near none needs [`AlignmentOptions::min_correlation_far`]
+/// and [`AlignmentOptions::min_points_far`] map points in view.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Support<'a> {
     /// RANSAC's best pose: [`AlignmentOptions::min_correlation`] near it.
@@ -733,10 +734,11 @@ fn descend(
     (finest.points >= options.min_points).then(|| Alignment {
         pose,
         correlation: region_correlation(map, &query.detail, &finest.visible),
-        // Set by the caller, which knows the poses the network supports.
+        // Set by the caller, which knows the poses the network supports; until then the
+        // strictest.
         required: options.min_correlation_far,
         points: finest.points,
-        required_points: options.min_points,
+        required_points: options.min_points_far.max(options.min_points),
         rival: None,
     })
 }

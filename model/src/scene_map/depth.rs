@@ -1,8 +1,9 @@
 //! Depth readings to surface points where the sensor is noisy: a plane fitted to the
 //! readings around a pixel ([`surface_depth`]) says how noisy the frame is and where the
 //! surface lies to centimetres; the neighbouring frames' readings of the same surface, each
-//! with its own noise, then take it to about a centimetre ([`refine_noisy_samples`]). Clean
-//! frames never come here, so their points stay exactly where their own readings put them.
+//! with its own noise, then take it to about a centimetre ([`refine_noisy_samples`]).
+//! Samples whose estimated noise is under 3 mm ([`CLEAN_NOISE_M`]: every sample of a clean
+//! frame) never come here, so their points stay exactly where their own readings put them.
 
 use nalgebra::{Isometry3, Matrix3, Vector3};
 use rayon::prelude::*;

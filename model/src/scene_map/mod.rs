@@ -57,9 +57,9 @@ pub struct MapOptions {
     /// solver's pose does not align.
     pub max_keyframes: usize,
     /// Where a frame's depth is noisy, place each point on a plane fitted to the readings
-    /// around it, then at the depth the neighbouring frames' readings agree on
-    /// ([`depth`]), instead of the mean of its own four; frames of clean depth are sampled
-    /// as without it (docs/scene-map.md, "Noisy depth").
+    /// around it, then at the depth the neighbouring frames' readings agree on, instead of
+    /// the mean of its own four; samples whose estimated noise is under 3 mm are taken as
+    /// without it (docs/scene-map.md, "Noisy depth").
     pub refine_noisy_depth: bool,
 }
 

@@ -21,8 +21,8 @@ pub struct AddMapArgs {
     /// Scene name in the model; default: the folder's name.
     #[arg(long)]
     name: Option<String>,
-    /// Keep each point at its own frame's readings even where the depth is noisy (maps as
-    /// sampled before session 12; docs/scene-map.md, "Noisy depth").
+    /// Keep each point at its own frame's readings even where the depth is noisy (no plane
+    /// fit, no neighbouring frames; docs/scene-map.md, "Noisy depth").
     #[arg(long)]
     raw_depth: bool,
 }
