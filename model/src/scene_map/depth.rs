@@ -5,6 +5,8 @@
 //! Samples whose estimated noise is under 3 mm ([`CLEAN_NOISE_M`]: every sample of a clean
 //! frame) never come here, so their points stay exactly where their own readings put them.
 
+use std::collections::BTreeMap;
+
 use nalgebra::{Isometry3, Matrix3, Vector3};
 use rayon::prelude::*;
 
@@ -26,23 +28,27 @@ pub(super) struct NoisyDepth {
 
 /// Moves every noisy sample of `samples` (one list per frame of `frames`, in capture
 /// order) along its ray to the depth its neighbouring frames' readings agree on
-/// ([`refined_depth`]). Depth maps are loaded a chunk of frames at a time, with their
-/// neighbours, so memory stays bounded on long captures; chunks without a noisy sample
-/// load nothing.
+/// ([`refined_depth`]). Frames are taken a chunk at a time; the depth maps of a chunk and
+/// its neighbours are a window that slides along the capture, each map read once, so memory
+/// stays bounded on long captures; chunks without a noisy sample load nothing.
 pub(super) fn refine_noisy_samples(
     frames: &[&Frame],
     samples: &mut [Vec<Sample>],
 ) -> Result<(), Error> {
     let reach = NEIGHBOURS_EACH_SIDE;
+    let mut window: BTreeMap<usize, DepthMap> = BTreeMap::new();
     for start in (0..frames.len()).step_by(CHUNK_FRAMES) {
         let end = (start + CHUNK_FRAMES).min(frames.len());
         if !samples[start..end].iter().flatten().any(|s| s.noisy_depth.is_some()) {
             continue;
         }
-        let loaded = start.saturating_sub(reach)..(end + reach).min(frames.len());
-        let depths: Vec<DepthMap> =
-            frames[loaded.clone()].par_iter().map(|f| f.load_depth()).collect::<Result<_, _>>()?;
-        let view = |j: usize| DepthView::new(frames[j], &depths[j - loaded.start]);
+        let needed = start.saturating_sub(reach)..(end + reach).min(frames.len());
+        window.retain(|&j, _| j >= needed.start);
+        let missing: Vec<usize> = needed.filter(|j| !window.contains_key(j)).collect();
+        let loaded: Vec<DepthMap> =
+            missing.par_iter().map(|&j| frames[j].load_depth()).collect::<Result<_, _>>()?;
+        window.extend(missing.into_iter().zip(loaded));
+        let view = |j: usize| DepthView::new(frames[j], &window[&j]);
         samples[start..end].par_iter_mut().enumerate().for_each(|(offset, frame_samples)| {
             let i = start + offset;
             let own = view(i);
@@ -74,7 +80,8 @@ pub(super) fn refine_noisy_samples(
 /// a noisy sample's depth ([`refined_depth`]).
 const NEIGHBOURS_EACH_SIDE: usize = 32;
 
-/// Frames whose samples are taken together, their neighbours' depth maps loaded with them.
+/// Frames whose samples are refined together (in parallel), their window of depth maps
+/// moved on between chunks.
 const CHUNK_FRAMES: usize = 32;
 
 /// A frame's depth readings with its camera, for refining samples' depths.
@@ -115,10 +122,10 @@ fn refined_depth(
 ) -> f64 {
     let variance = |z: f64| (noise_at_one_metre * z * z).powi(2).max(1e-8);
     let ray = own.intrinsics.unproject(pixel.0, pixel.1, 1.0);
+    let own_weight = 4.0 / variance(initial);
     let mut z = initial;
     for _ in 0..2 {
         let world = own.camera_to_world * (ray * z);
-        let own_weight = 4.0 / variance(initial);
         let (mut weights, mut sum) = (own_weight, own_weight * initial);
         for n in neighbours {
             let p = n.world_to_camera * world;
