@@ -345,7 +345,7 @@ pub fn check_with_map(
                 rival_distance_m: rival.distance_m,
             },
         }
-    } else if aligned.correlation >= aligned.required && aligned.points < aligned.required_points {
+    } else if aligned.scores_enough() && !aligned.sees_enough() {
         // Too little of the map in view for a pose that the image alone has to carry.
         Verdict::NotLocalized {
             reason: NotLocalizedReason::MapNotVisible { required: aligned.required_points },

@@ -119,7 +119,17 @@ pub struct Rival {
 impl Alignment {
     /// Whether the correlation reaches the threshold, with enough of the map in view.
     pub fn passes(&self) -> bool {
-        self.correlation >= self.required && self.points >= self.required_points
+        self.scores_enough() && self.sees_enough()
+    }
+
+    /// Whether the correlation reaches the threshold.
+    pub fn scores_enough(&self) -> bool {
+        self.correlation >= self.required
+    }
+
+    /// Whether enough of the map is in view for this pose.
+    pub fn sees_enough(&self) -> bool {
+        self.points >= self.required_points
     }
 
     /// Whether the verdict trusts this pose: it passes and no distinct pose passed too.
