@@ -293,10 +293,12 @@ pub fn check_with_map(
 ) -> Result<Option<AlignmentCheck>, Error> {
     let candidate = estimate.candidate;
     estimate.pose = None;
-    let query = Query::new(map, &GrayImage::from_rgb(rgb), intrinsics, &options.alignment);
+    // The far threshold of this room, where its map measured one.
+    let alignment = options.alignment.for_map(map);
+    let query = Query::new(map, &GrayImage::from_rgb(rgb), intrinsics, &alignment);
     let from_solver = candidate
         .zip(query.as_ref())
-        .and_then(|(start, query)| align(map, query, &start, &options.alignment))
+        .and_then(|(start, query)| align(map, query, &start, &alignment))
         .map(|a| (a, AlignmentStart::Solver));
     let aligned = match from_solver {
         // An ambiguous view stays ambiguous: searching elsewhere could find one copy alone.
@@ -311,7 +313,7 @@ pub fn check_with_map(
                         &options.hypotheses,
                     )?;
                     let support = Support { solver: candidate.as_ref(), hypotheses: &hypotheses };
-                    relocalize(map, query, &support, &options.alignment)
+                    relocalize(map, query, &support, &alignment)
                 }
                 None => None,
             }
@@ -325,7 +327,7 @@ pub fn check_with_map(
     };
     let Some((aligned, start)) = aligned else {
         estimate.verdict = Verdict::NotLocalized {
-            reason: NotLocalizedReason::MapNotVisible { required: options.alignment.min_points },
+            reason: NotLocalizedReason::MapNotVisible { required: alignment.min_points },
         };
         return Ok(None);
     };

@@ -16,7 +16,7 @@ use ofvl_model::pose::metrics::pose_error;
 use ofvl_model::pose::{CameraPose, NotLocalizedReason, Verdict, WorldToCamera};
 use ofvl_model::scene_map::{
     Alignment, AlignmentOptions, GrayImage, LazyViews, MapOptions, Query, SceneMap, Support, align,
-    relocalize,
+    relocalize, wrong_pose_correlation,
 };
 use ofvl_model::synth::{SynthConfig, write_dataset};
 use tempfile::TempDir;
@@ -27,6 +27,12 @@ fn rooms() -> (TempDir, Vec<PathBuf>) {
     let config = SynthConfig { frames_per_sequence: 30, ..SynthConfig::default() };
     let scenes = write_dataset(dir.path(), 2, 41, &config, &|| {}).unwrap();
     (dir, scenes)
+}
+
+/// Map options without the calibration of the far threshold: these tests align with fixed
+/// thresholds, and the calibration's descents would take a minute per map.
+fn uncalibrated() -> MapOptions {
+    MapOptions { calibration_frames: 0, ..MapOptions::default() }
 }
 
 fn train_frames(scene: &PathBuf) -> Vec<Frame> {
@@ -48,8 +54,11 @@ fn perturbed(pose: &Isometry3<f64>, shift_m: f64, turn_deg: f64) -> Isometry3<f6
 #[test]
 fn a_map_survives_its_blob() {
     let (_dir, scenes) = rooms();
-    let map = SceneMap::build(&train_frames(&scenes[0]), &MapOptions::default()).unwrap();
+    // Calibrated on two frames (enough to store a measurement; the default's 24 take a minute).
+    let options = MapOptions { calibration_frames: 2, ..MapOptions::default() };
+    let map = SceneMap::build(&train_frames(&scenes[0]), &options).unwrap();
     assert!(map.len() > 1000, "{} points", map.len());
+    assert!(map.wrong_pose_correlation.is_some_and(|c| (-1.0..=1.0).contains(&c)));
     let net = MultiSceneNet::new(NetConfig::tiny(), &["room"], 0, &Device::Cpu).unwrap();
     let plain = export::scene_blob(&net, 0, DType::F32, None).unwrap();
     let with_map = export::scene_blob(&net, 0, DType::F32, Some(&map)).unwrap();
@@ -98,6 +107,30 @@ fn a_map_survives_its_blob() {
 }
 
 #[test]
+fn a_calibration_out_of_range_is_refused() {
+    let map = SceneMap {
+        points: vec![[0.0, 0.0, 2.0]],
+        intensity: vec![10],
+        intensity_coarse: vec![[10, 10]],
+        detail: vec![128],
+        focal_px: 262.5,
+        keyframes: vec![WorldToCamera::default()],
+        wrong_pose_correlation: Some(0.3),
+        views: LazyViews::default(),
+    };
+    let origin = std::path::Path::new("<test>");
+    let blob = |tensors: &std::collections::BTreeMap<String, Tensor>| {
+        safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), None).unwrap()
+    };
+    let mut tensors = map.tensors().unwrap();
+    assert_eq!(SceneMap::from_blob(&blob(&tensors), origin).unwrap(), Some(map.clone()));
+    let value = Tensor::from_vec(vec![2.0f32], 1, &Device::Cpu).unwrap();
+    tensors.insert("map.wrong_pose_correlation".into(), value);
+    let error = SceneMap::from_blob(&blob(&tensors), origin).unwrap_err().to_string();
+    assert!(error.contains("map.wrong_pose_correlation"), "{error}");
+}
+
+#[test]
 fn images_too_small_or_maps_too_sparse_give_no_alignment() {
     let map = SceneMap {
         points: vec![[0.0, 0.0, 2.0], [0.1, 0.0, 2.0], [0.0, 0.1, 2.0]],
@@ -106,6 +139,7 @@ fn images_too_small_or_maps_too_sparse_give_no_alignment() {
         detail: vec![128, 200, 60],
         focal_px: 262.5,
         keyframes: vec![WorldToCamera::default()],
+        wrong_pose_correlation: None,
         views: LazyViews::default(),
     };
     let k = Intrinsics { fx: 525.0, fy: 525.0, cx: 320.0, cy: 240.0 };
@@ -125,7 +159,7 @@ fn images_too_small_or_maps_too_sparse_give_no_alignment() {
 fn alignment_brings_a_rough_pose_to_the_truth() {
     let (_dir, scenes) = rooms();
     let frames = train_frames(&scenes[0]);
-    let map = SceneMap::build(&frames, &MapOptions::default()).unwrap();
+    let map = SceneMap::build(&frames, &uncalibrated()).unwrap();
     let options = AlignmentOptions::default();
     // Frames the map did not sample (it takes every second one), from rough starts: all
     // but one come to within a centimetre, and their detail correlates clearly with the
@@ -163,8 +197,8 @@ fn alignment_brings_a_rough_pose_to_the_truth() {
 fn a_frame_is_found_from_the_keyframes_alone() {
     let (_dir, scenes) = rooms();
     let frames = train_frames(&scenes[0]);
-    let map = SceneMap::build(&frames, &MapOptions { max_keyframes: 30, ..MapOptions::default() })
-        .unwrap();
+    let map =
+        SceneMap::build(&frames, &MapOptions { max_keyframes: 30, ..uncalibrated() }).unwrap();
     assert_eq!(map.keyframes.len(), 30);
     // A frame between keyframes (they are every 2nd of 60), with no start pose at all.
     let frame = &frames[27];
@@ -191,7 +225,7 @@ fn a_frame_that_no_keyframe_looks_like_is_found_from_the_maps_views() {
     });
     let map = SceneMap {
         keyframes: keyframes.to_vec(),
-        ..SceneMap::build(&frames, &MapOptions::default()).unwrap()
+        ..SceneMap::build(&frames, &uncalibrated()).unwrap()
     };
     let image = GrayImage::from_rgb(&frame.load_color().unwrap());
     let options = AlignmentOptions::default();
@@ -231,7 +265,7 @@ fn doubted_prediction(frame: &Frame) -> CellPrediction {
 fn the_map_decides_the_verdict() {
     let (_dir, scenes) = rooms();
     let frames = train_frames(&scenes[0]);
-    let map = SceneMap::build(&frames, &MapOptions::default()).unwrap();
+    let map = SceneMap::build(&frames, &uncalibrated()).unwrap();
     let options = LocalizeOptions::default();
     let frame = &frames[15];
     let rgb = frame.load_color().unwrap();
@@ -272,10 +306,8 @@ fn a_pose_the_solver_missed_is_found_among_the_other_hypotheses() {
     let (_dir, scenes) = rooms();
     let frames = train_frames(&scenes[0]);
     // No keyframes: only the network's other hypotheses can lead the search to the truth.
-    let map = SceneMap {
-        keyframes: Vec::new(),
-        ..SceneMap::build(&frames, &MapOptions::default()).unwrap()
-    };
+    let map =
+        SceneMap { keyframes: Vec::new(), ..SceneMap::build(&frames, &uncalibrated()).unwrap() };
     let options = LocalizeOptions::default();
     let frame = &frames[15];
     let rgb = frame.load_color().unwrap();
@@ -340,6 +372,7 @@ fn wall_map(k: &Intrinsics, period: Option<i64>) -> SceneMap {
         detail: Vec::new(),
         focal_px: k.fx as f32,
         keyframes: Vec::new(),
+        wrong_pose_correlation: None,
         views: LazyViews::default(),
     };
     for i in -400..400 {
@@ -392,4 +425,20 @@ fn a_view_of_wallpaper_that_repeats_is_ambiguous() {
     let periods = rival.distance_m / 0.5;
     assert!(periods > 0.5 && (periods - periods.round()).abs() < 0.1, "{rival:?}");
     assert!(!repeating.trusted());
+}
+
+#[test]
+fn wrong_poses_match_well_only_where_the_wallpaper_repeats() {
+    let k = Intrinsics { fx: 262.0, fy: 262.0, cx: 159.5, cy: 119.5 };
+    let options = AlignmentOptions::default();
+    let truth = WorldToCamera::from_camera_to_world(&Isometry3::translation(0.2, 0.0, 0.0));
+    let wrong = |period| {
+        let map = wall_map(&k, period);
+        let image = GrayImage::from_rgb(&wall_view(0.2, &k, period));
+        wrong_pose_correlation(&map, &image, &k, &truth, &options)
+    };
+    let (unique, repeating) = (wrong(None), wrong(Some(10)));
+    // A copy of the view a period along fits as well as the truth.
+    assert!(repeating > options.min_correlation_far, "{repeating}");
+    assert!(unique < options.min_correlation, "{unique}");
 }

@@ -54,6 +54,12 @@ pub struct AlignmentOptions {
     /// keyframes, or moved far by its descent): the image alone has to carry it (a view of
     /// one repetitive texture can fit a wrong pose at 0.4, docs/scene-map.md).
     pub min_correlation_far: f64,
+    /// On a calibrated map ([`SceneMap::wrong_pose_correlation`]), the far threshold is the
+    /// highest correlation a wrong pose reached there plus this margin, within
+    /// [`AlignmentOptions::min_correlation`]..[`AlignmentOptions::min_correlation_far`]
+    /// ([`AlignmentOptions::for_map`]): a room without repeated texture has no wrong pose
+    /// near 0.45, and right poses of its plain views score 0.05-0.45 (docs/scene-map.md).
+    pub wrong_pose_margin: f64,
     pub near_m: f64,
     /// Two aligned poses whose camera centres are farther apart than this (metres), or
     /// whose rotations differ by more than `distinct_deg`, are different answers: when both
@@ -78,10 +84,27 @@ impl Default for AlignmentOptions {
             min_correlation: 0.25,
             min_correlation_hypothesis: 0.35,
             min_correlation_far: 0.45,
+            wrong_pose_margin: 0.1,
             near_m: 0.5,
             distinct_m: 0.1,
             distinct_deg: 3.0,
             rival_ratio: 0.85,
+        }
+    }
+}
+
+impl AlignmentOptions {
+    /// These options with the far threshold of `map`'s calibration, and the hypotheses'
+    /// threshold not above it; as they are for a map without one.
+    pub fn for_map(&self, map: &SceneMap) -> AlignmentOptions {
+        let Some(wrong) = map.wrong_pose_correlation else { return self.clone() };
+        let far = (f64::from(wrong) + self.wrong_pose_margin)
+            .min(self.min_correlation_far)
+            .max(self.min_correlation);
+        AlignmentOptions {
+            min_correlation_far: far,
+            min_correlation_hypothesis: self.min_correlation_hypothesis.min(far),
+            ..self.clone()
         }
     }
 }
@@ -677,16 +700,12 @@ fn descend_from(
     if !first.passes() {
         return Some(first);
     }
-    let (coarsest, level) = query.coarsest();
-    let search = Search::rough(options, 1);
     for [x, y] in RIVAL_SHIFTS_M {
         let shifted = WorldToCamera {
             rotation: first.pose.rotation,
             translation: first.pose.translation - Vector3::new(x, y, 0.0),
         };
-        let turns = search_turns(map, level, &shifted, &search, min_points(options, coarsest));
-        let Some((_, turn)) = turns.into_iter().next() else { continue };
-        let Some(mut alignment) = descend(map, query, turn, options) else { continue };
+        let Some(mut alignment) = rough_descent(map, query, &shifted, options) else { continue };
         support.judge(&mut alignment, options);
         aligned.push(alignment);
         if answer(&aligned, options).is_some_and(|best| best.rival.is_some()) {
@@ -694,6 +713,21 @@ fn descend_from(
         }
     }
     answer(&aligned, options)
+}
+
+/// A descent from the best turn of a rough search around `start` (the look beside a pose,
+/// the calibration's wrong starts); `None` when too few map points are in view.
+pub(super) fn rough_descent(
+    map: &SceneMap,
+    query: &Query,
+    start: &WorldToCamera,
+    options: &AlignmentOptions,
+) -> Option<Alignment> {
+    let (coarsest, level) = query.coarsest();
+    let search = Search::rough(options, 1);
+    let turns = search_turns(map, level, start, &search, min_points(options, coarsest));
+    let (_, turn) = turns.into_iter().next()?;
+    descend(map, query, turn, options)
 }
 
 /// The answer among aligned poses: the passing one of highest correlation, with a rival
@@ -829,6 +863,35 @@ mod tests {
             required_points: 1000,
             rival: None,
         }
+    }
+
+    #[test]
+    fn a_calibrated_map_sets_the_far_threshold_within_the_bounds() {
+        let options = AlignmentOptions::default();
+        let map = |wrong| SceneMap {
+            points: Vec::new(),
+            intensity: Vec::new(),
+            intensity_coarse: Vec::new(),
+            detail: Vec::new(),
+            focal_px: 100.0,
+            keyframes: Vec::new(),
+            wrong_pose_correlation: wrong,
+            views: Default::default(),
+        };
+        let thresholds = |wrong| {
+            let o = options.for_map(&map(wrong));
+            (o.min_correlation, o.min_correlation_hypothesis, o.min_correlation_far)
+        };
+        // Not measured: as configured.
+        assert_eq!(thresholds(None), (0.25, 0.35, 0.45));
+        // Wrong poses up to 0.2: 0.3 for a pose the image alone carries, and for one near a
+        // hypothesis no more than that.
+        let (near, hypothesis, far) = thresholds(Some(0.2));
+        assert_eq!(near, 0.25);
+        assert!((far - 0.3).abs() < 1e-6 && hypothesis == far, "{far} {hypothesis}");
+        // Never under the solver's threshold, never above the configured far one.
+        assert_eq!(thresholds(Some(-1.0)), (0.25, 0.25, 0.25));
+        assert_eq!(thresholds(Some(0.7)), (0.25, 0.35, 0.45));
     }
 
     #[test]

@@ -13,6 +13,7 @@
 //! map was sampled at (its focal length times [`SceneMap::focal_px`] over the query's).
 
 mod align;
+mod calibration;
 mod depth;
 mod gray;
 mod views;
@@ -25,6 +26,7 @@ use candle_core::{DType, Device, Tensor};
 use rayon::prelude::*;
 
 pub use align::{Alignment, AlignmentOptions, Query, Support, align, relocalize};
+pub use calibration::wrong_pose_correlation;
 pub use gray::GrayImage;
 
 use crate::Error;
@@ -40,6 +42,7 @@ const DETAIL: &str = "map.detail";
 const INTENSITY_COARSE: &str = "map.intensity_coarse";
 const FOCAL: &str = "map.focal_px";
 const KEYFRAMES: &str = "map.keyframes";
+const WRONG_POSE_CORRELATION: &str = "map.wrong_pose_correlation";
 
 /// How a map is sampled from a scene's training frames.
 #[derive(Debug, Clone, PartialEq)]
@@ -61,6 +64,10 @@ pub struct MapOptions {
     /// the mean of its own four; samples whose estimated noise is under 3 mm are taken as
     /// without it (docs/scene-map.md, "Noisy depth").
     pub refine_noisy_depth: bool,
+    /// Training frames the map does not sample (evenly spread) on which the highest
+    /// correlation of a wrong pose is measured ([`SceneMap::wrong_pose_correlation`]); 0:
+    /// none, the far threshold stays [`AlignmentOptions::min_correlation_far`].
+    pub calibration_frames: usize,
 }
 
 impl Default for MapOptions {
@@ -72,6 +79,7 @@ impl Default for MapOptions {
             max_points: 100_000,
             max_keyframes: 64,
             refine_noisy_depth: true,
+            calibration_frames: 24,
         }
     }
 }
@@ -95,6 +103,12 @@ pub struct SceneMap {
     pub focal_px: f32,
     /// Training camera poses, evenly spread over the capture.
     pub keyframes: Vec<WorldToCamera>,
+    /// The highest correlation a wrong pose reached on this map ([`wrong_pose_correlation`]
+    /// over training frames it does not sample; -1 when none saw enough of it), from which
+    /// [`AlignmentOptions::for_map`] sets the threshold for a pose the image alone carries.
+    /// `None` for maps measured without it (written before it existed, or with
+    /// [`MapOptions::calibration_frames`] 0).
+    pub wrong_pose_correlation: Option<f32>,
     /// The map rendered from the keyframes' positions in every direction, built on first use
     /// by [`relocalize`].
     pub views: LazyViews,
@@ -182,15 +196,23 @@ impl SceneMap {
         loop {
             let kept = strongest_per_voxel(&samples, voxel);
             if kept.len() <= options.max_points {
-                return Ok(SceneMap {
+                let mut map = SceneMap {
                     points: kept.iter().map(|&i| samples[i].point).collect(),
                     intensity: kept.iter().map(|&i| samples[i].intensity).collect(),
                     intensity_coarse: kept.iter().map(|&i| samples[i].intensity_coarse).collect(),
                     detail: kept.iter().map(|&i| samples[i].detail).collect(),
                     focal_px,
                     keyframes,
+                    wrong_pose_correlation: None,
                     views: LazyViews::default(),
-                });
+                };
+                let calibration = calibration_frames(frames, options);
+                if !calibration.is_empty() {
+                    let options = AlignmentOptions::default();
+                    map.wrong_pose_correlation =
+                        Some(calibration::calibrate(&map, &calibration, &options)?);
+                }
+                return Ok(map);
             }
             voxel *= 1.25;
         }
@@ -210,7 +232,7 @@ impl SceneMap {
         let flat: Vec<f32> = self.points.iter().flatten().copied().collect();
         let keyframes: Vec<f32> = self.keyframes.iter().flat_map(keyframe_values).collect();
         let device = &Device::Cpu;
-        Ok(BTreeMap::from([
+        let mut tensors = BTreeMap::from([
             (POINTS.to_string(), Tensor::from_vec(flat, (n, 3), device)?),
             (INTENSITY.to_string(), Tensor::from_vec(self.intensity.clone(), n, device)?),
             (DETAIL.to_string(), Tensor::from_vec(self.detail.clone(), n, device)?),
@@ -227,7 +249,12 @@ impl SceneMap {
                 KEYFRAMES.to_string(),
                 Tensor::from_vec(keyframes, (self.keyframes.len(), 12), device)?,
             ),
-        ]))
+        ]);
+        if let Some(wrong) = self.wrong_pose_correlation {
+            let tensor = Tensor::from_vec(vec![wrong], 1, device)?;
+            tensors.insert(WRONG_POSE_CORRELATION.to_string(), tensor);
+        }
+        Ok(tensors)
     }
 
     /// Takes the map's tensors out of a scene blob's tensors: `None` when the blob has no
@@ -239,6 +266,8 @@ impl SceneMap {
         let parts = [POINTS, INTENSITY, DETAIL, FOCAL, KEYFRAMES].map(|name| tensors.remove(name));
         // Optional: maps written before it existed use `intensity` on every level.
         let coarse = tensors.remove(INTENSITY_COARSE);
+        // Optional: maps written before it existed keep the default far threshold.
+        let wrong = tensors.remove(WRONG_POSE_CORRELATION);
         let stray = tensors.keys().find(|k| k.starts_with(TENSOR_PREFIX)).cloned();
         if let Some(name) = stray {
             return Err(Error::bad_file(origin, format!("unexpected map tensor {name}")));
@@ -282,6 +311,16 @@ impl SceneMap {
             return Err(bad("map.focal_px must be one f32".into()));
         }
         let focal_px = focal.to_vec1::<f32>()?[0];
+        let wrong_pose_correlation = match &wrong {
+            None => None,
+            Some(t) if t.dims() == [1] && t.dtype() == DType::F32 => {
+                Some(t.to_vec1::<f32>()?[0]).filter(|c| (-1.0..=1.0).contains(c))
+            }
+            Some(_) => None,
+        };
+        if wrong.is_some() && wrong_pose_correlation.is_none() {
+            return Err(bad(format!("{WRONG_POSE_CORRELATION} must be one f32 in -1..1")));
+        }
         let count = keyframes.dims().first().copied().unwrap_or(0);
         if keyframes.dims() != [count, 12] || keyframes.dtype() != DType::F32 {
             return Err(bad("map.keyframes must be f32 [K, 12]".into()));
@@ -304,6 +343,7 @@ impl SceneMap {
             detail: detail.to_vec1::<u8>()?,
             focal_px,
             keyframes,
+            wrong_pose_correlation,
             views: LazyViews::default(),
         }))
     }
@@ -315,6 +355,24 @@ impl SceneMap {
         tensors.retain(|name, _| name.starts_with(TENSOR_PREFIX));
         SceneMap::take_from(&mut tensors, origin)
     }
+}
+
+/// The training frames the calibration measures on: at most
+/// [`MapOptions::calibration_frames`] of those the map does not sample (of all frames when
+/// it samples every one), evenly spread.
+fn calibration_frames<'a>(frames: &'a [Frame], options: &MapOptions) -> Vec<&'a Frame> {
+    let step = options.frame_step;
+    let unsampled: Vec<&Frame> = if step > 1 {
+        frames.iter().enumerate().filter(|(i, _)| i % step != 0).map(|(_, f)| f).collect()
+    } else {
+        frames.iter().collect()
+    };
+    let wanted = options.calibration_frames.min(unsampled.len());
+    if wanted == 0 {
+        return Vec::new();
+    }
+    let stride = unsampled.len() as f64 / wanted as f64;
+    (0..wanted).map(|i| unsampled[(i as f64 * stride) as usize]).collect()
 }
 
 /// A keyframe as stored: rotation rows, then translation.

@@ -37,9 +37,9 @@ pub fn run(args: &AddMapArgs) -> anyhow::Result<()> {
     let map = SceneMap::build(&frames, &options)?;
     dir.save_scene(&net, scene, Some(&map), &args.scene)?;
     println!(
-        "scene {name:?} of {}: map of {} points from {} training frames in {:.1} s",
+        "scene {name:?} of {}: {} from {} training frames in {:.1} s",
         args.base.display(),
-        map.len(),
+        super::map_summary(&map),
         frames.len(),
         started.elapsed().as_secs_f64()
     );

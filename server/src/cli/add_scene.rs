@@ -151,7 +151,7 @@ pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
     let report = &learned.report;
     dir.save_scene(&net, report.scene, learned.map.as_ref(), &args.scene)?;
     let map = learned.map.as_ref().map_or("no map".to_owned(), |m| {
-        format!("map of {} points sampled in {:.1} s", m.len(), learned.map_time.as_secs_f64())
+        format!("{} (sampled in {:.1} s)", super::map_summary(m), learned.map_time.as_secs_f64())
     });
     println!(
         "added scene {name:?} to {} in {} steps ({:.0} s{}): best held-out cell error {} m; {map}",

@@ -38,7 +38,7 @@ pub struct EvalArgs {
     min_inlier_ratio: Option<f64>,
     /// Smallest correlation of the scene map's detail with the image at the aligned pose,
     /// wherever it started (default: the service's, 0.25 near the solver's pose, 0.35 near
-    /// another hypothesis, 0.45 otherwise).
+    /// another hypothesis, 0.45 otherwise, or the far threshold of the map's calibration).
     #[arg(long)]
     min_correlation: Option<f64>,
     /// Views of the scene map tried as starts when the solver's pose does not align (default:

@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 use ofvl_model::dataset::Dataset;
 use ofvl_model::model_dir::ModelDir;
 use ofvl_model::net::MultiSceneNet;
+use ofvl_model::scene_map::{AlignmentOptions, SceneMap};
 
 mod add_map;
 mod add_scene;
@@ -83,6 +84,19 @@ fn load_model(base: &Path, left_out: Option<&str>) -> anyhow::Result<(ModelDir, 
 }
 
 /// The scene name a command was given, else the scene folder's own name.
+/// What a sampled map holds, for the commands that make one: its points and the far
+/// threshold its calibration gives the service's verdict.
+fn map_summary(map: &SceneMap) -> String {
+    let far = AlignmentOptions::default().for_map(map).min_correlation_far;
+    match map.wrong_pose_correlation {
+        Some(wrong) => format!(
+            "map of {} points, wrong poses up to {wrong:.2}: far threshold {far:.2}",
+            map.len()
+        ),
+        None => format!("map of {} points, not calibrated: far threshold {far:.2}", map.len()),
+    }
+}
+
 fn scene_name(name: Option<&str>, folder: &Path) -> anyhow::Result<String> {
     match name {
         Some(name) => Ok(name.to_owned()),
