@@ -58,7 +58,7 @@ fn a_map_survives_its_blob() {
     let options = MapOptions { calibration_frames: 2, ..MapOptions::default() };
     let map = SceneMap::build(&train_frames(&scenes[0]), &options).unwrap();
     assert!(map.len() > 1000, "{} points", map.len());
-    assert!(map.wrong_pose_correlation.is_some_and(|c| (-1.0..=1.0).contains(&c)));
+    assert!(map.wrong_pose_correlation.is_some(), "nothing measured");
     let net = MultiSceneNet::new(NetConfig::tiny(), &["room"], 0, &Device::Cpu).unwrap();
     let plain = export::scene_blob(&net, 0, DType::F32, None).unwrap();
     let with_map = export::scene_blob(&net, 0, DType::F32, Some(&map)).unwrap();
@@ -124,10 +124,17 @@ fn a_calibration_out_of_range_is_refused() {
     };
     let mut tensors = map.tensors().unwrap();
     assert_eq!(SceneMap::from_blob(&blob(&tensors), origin).unwrap(), Some(map.clone()));
-    let value = Tensor::from_vec(vec![2.0f32], 1, &Device::Cpu).unwrap();
-    tensors.insert("map.wrong_pose_correlation".into(), value);
-    let error = SceneMap::from_blob(&blob(&tensors), origin).unwrap_err().to_string();
-    assert!(error.contains("map.wrong_pose_correlation"), "{error}");
+    let device = &Device::Cpu;
+    for bad in [
+        Tensor::from_vec(vec![2.0f32], 1, device),
+        Tensor::from_vec(vec![f32::NAN], 1, device),
+        Tensor::from_vec(vec![0.1f32, 0.2], 2, device),
+        Tensor::from_vec(vec![0.1f64], 1, device),
+    ] {
+        tensors.insert("map.wrong_pose_correlation".into(), bad.unwrap());
+        let error = SceneMap::from_blob(&blob(&tensors), origin).unwrap_err().to_string();
+        assert!(error.contains("map.wrong_pose_correlation"), "{error}");
+    }
 }
 
 #[test]
@@ -435,9 +442,12 @@ fn wrong_poses_match_well_only_where_the_wallpaper_repeats() {
     let wrong = |period| {
         let map = wall_map(&k, period);
         let image = GrayImage::from_rgb(&wall_view(0.2, &k, period));
-        wrong_pose_correlation(&map, &image, &k, &truth, &options)
+        wrong_pose_correlation(&map, &image, &k, &truth, &options).expect("descents in view")
     };
     let (unique, repeating) = (wrong(None), wrong(Some(10)));
+    // Some descent lands away from the truth on the unique wall too (a shift along it and
+    // a turn are nearly interchangeable), but it does not match.
+    assert!(unique > -1.0, "{unique}");
     // A copy of the view a period along fits as well as the truth.
     assert!(repeating > options.min_correlation_far, "{repeating}");
     assert!(unique < options.min_correlation, "{unique}");

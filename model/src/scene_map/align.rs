@@ -60,6 +60,12 @@ pub struct AlignmentOptions {
     /// ([`AlignmentOptions::for_map`]): a room without repeated texture has no wrong pose
     /// near 0.45, and right poses of its plain views score 0.05-0.45 (docs/scene-map.md).
     pub wrong_pose_margin: f64,
+    /// A pose that passes near the solver's with this correlation ends the descents at once,
+    /// unchecked against the remaining starts and the look beside ([`RIVAL_SHIFTS_M`]).
+    /// Not lowered by a room's calibration, which counts copies of a view, not near misses:
+    /// settling at room-a3's 0.40 reported a pose 5 cm off at 0.43 where the look beside
+    /// had found one within 5 cm at 0.54.
+    pub settle_correlation: f64,
     pub near_m: f64,
     /// Two aligned poses whose camera centres are farther apart than this (metres), or
     /// whose rotations differ by more than `distinct_deg`, are different answers: when both
@@ -85,6 +91,7 @@ impl Default for AlignmentOptions {
             min_correlation_hypothesis: 0.35,
             min_correlation_far: 0.45,
             wrong_pose_margin: 0.1,
+            settle_correlation: 0.45,
             near_m: 0.5,
             distinct_m: 0.1,
             distinct_deg: 3.0,
@@ -669,8 +676,8 @@ const RETRIEVED_DESCENTS: usize = 3;
 const PRE_RANKED_PER_START: usize = 4;
 
 /// Descents from `starts` in order, and the answer among them ([`answer`]). A pose that
-/// passes near the solver's with a correlation that would carry it on the image alone ends
-/// the descents at once; a weaker one, or one that only the image vouches for, is checked
+/// passes near the solver's with [`AlignmentOptions::settle_correlation`] ends the
+/// descents at once; a weaker one, or one that only the image vouches for, is checked
 /// against the remaining starts and then beside it ([`RIVAL_SHIFTS_M`]): a better pose
 /// there replaces it (a descent can stop one period of a texture short of the truth), an
 /// about equal one makes the view ambiguous.
@@ -684,7 +691,7 @@ fn descend_from(
     let settled = |a: &Alignment| {
         a.passes()
             && a.required <= options.min_correlation
-            && a.correlation >= options.min_correlation_far
+            && a.correlation >= options.settle_correlation
     };
     let mut aligned = Vec::new();
     for start in starts {

@@ -44,12 +44,13 @@ const KEYFRAME_STARTS: usize = 3;
 const KEYFRAME_MIN_M: f64 = 0.75;
 
 /// The highest correlation of a wrong pose over `frames` ([`wrong_pose_correlation`] of
-/// each); -1 when none saw enough of the map.
+/// each): -1 when every descent came back to the truth, `None` when none saw enough of the
+/// map to say.
 pub(super) fn calibrate(
     map: &SceneMap,
     frames: &[&Frame],
     options: &AlignmentOptions,
-) -> Result<f32, Error> {
+) -> Result<Option<f32>, Error> {
     let per_frame = frames
         .par_iter()
         .map(|frame| {
@@ -57,33 +58,36 @@ pub(super) fn calibrate(
             let truth = WorldToCamera::from_camera_to_world(&frame.pose);
             Ok(wrong_pose_correlation(map, &image, &frame.intrinsics, &truth, options))
         })
-        .collect::<Result<Vec<f64>, Error>>()?;
-    Ok(per_frame.into_iter().fold(-1.0, f64::max) as f32)
+        .collect::<Result<Vec<Option<f64>>, Error>>()?;
+    Ok(per_frame.into_iter().flatten().reduce(f64::max).map(|c| c as f32))
 }
 
 /// The highest correlation that a pose away from `truth` (farther than
 /// [`AlignmentOptions::distinct_m`] or turned more than [`AlignmentOptions::distinct_deg`])
 /// with [`AlignmentOptions::min_points_far`] map points in view reaches for `image` from
-/// the wrong starts; -1 when none does.
+/// the wrong starts: -1 when every such descent came back to the truth, `None` when none
+/// saw that much of the map (nothing measured).
 pub fn wrong_pose_correlation(
     map: &SceneMap,
     image: &GrayImage,
     k: &Intrinsics,
     truth: &WorldToCamera,
     options: &AlignmentOptions,
-) -> f64 {
-    let Some(query) = Query::new(map, image, k, options) else { return -1.0 };
+) -> Option<f64> {
+    let query = Query::new(map, image, k, options)?;
     let elsewhere = |pose: &WorldToCamera| {
         let difference = pose.difference(truth);
         difference.translation_m > options.distinct_m
             || difference.rotation_deg > options.distinct_deg
     };
-    wrong_starts(map, truth)
+    let landed: Vec<_> = wrong_starts(map, truth)
         .par_iter()
         .filter_map(|start| rough_descent(map, &query, start, options))
-        .filter(|a| a.points >= options.min_points_far && elsewhere(&a.pose))
-        .map(|a| a.correlation)
-        .reduce(|| -1.0, f64::max)
+        .filter(|a| a.points >= options.min_points_far)
+        .collect();
+    (!landed.is_empty()).then(|| {
+        landed.iter().filter(|a| elsewhere(&a.pose)).map(|a| a.correlation).fold(-1.0, f64::max)
+    })
 }
 
 /// Starts that are not the truth: shifted, turned, and the nearest keyframes some way off.

@@ -104,10 +104,10 @@ pub struct SceneMap {
     /// Training camera poses, evenly spread over the capture.
     pub keyframes: Vec<WorldToCamera>,
     /// The highest correlation a wrong pose reached on this map ([`wrong_pose_correlation`]
-    /// over training frames it does not sample; -1 when none saw enough of it), from which
-    /// [`AlignmentOptions::for_map`] sets the threshold for a pose the image alone carries.
-    /// `None` for maps measured without it (written before it existed, or with
-    /// [`MapOptions::calibration_frames`] 0).
+    /// over training frames it does not sample; -1 when every descent came back to the
+    /// truth), from which [`AlignmentOptions::for_map`] sets the threshold for a pose the
+    /// image alone carries. `None` for maps not measured (written before it existed, with
+    /// [`MapOptions::calibration_frames`] 0, or where no descent saw enough of the map).
     pub wrong_pose_correlation: Option<f32>,
     /// The map rendered from the keyframes' positions in every direction, built on first use
     /// by [`relocalize`].
@@ -208,9 +208,10 @@ impl SceneMap {
                 };
                 let calibration = calibration_frames(frames, options);
                 if !calibration.is_empty() {
+                    // The service's options: the verdict that the threshold is for.
                     let options = AlignmentOptions::default();
                     map.wrong_pose_correlation =
-                        Some(calibration::calibrate(&map, &calibration, &options)?);
+                        calibration::calibrate(&map, &calibration, &options)?;
                 }
                 return Ok(map);
             }
@@ -311,16 +312,22 @@ impl SceneMap {
             return Err(bad("map.focal_px must be one f32".into()));
         }
         let focal_px = focal.to_vec1::<f32>()?[0];
-        let wrong_pose_correlation = match &wrong {
+        let wrong_pose_correlation = match wrong {
             None => None,
             Some(t) if t.dims() == [1] && t.dtype() == DType::F32 => {
-                Some(t.to_vec1::<f32>()?[0]).filter(|c| (-1.0..=1.0).contains(c))
+                let value = t.to_vec1::<f32>()?[0];
+                if !(-1.0..=1.0).contains(&value) {
+                    let name = WRONG_POSE_CORRELATION;
+                    return Err(bad(format!("{name} is {value}, expected -1..1")));
+                }
+                Some(value)
             }
-            Some(_) => None,
+            Some(t) => {
+                let (dtype, dims) = (t.dtype(), t.dims());
+                let name = WRONG_POSE_CORRELATION;
+                return Err(bad(format!("{name} is {dtype:?} {dims:?}, expected f32 [1]")));
+            }
         };
-        if wrong.is_some() && wrong_pose_correlation.is_none() {
-            return Err(bad(format!("{WRONG_POSE_CORRELATION} must be one f32 in -1..1")));
-        }
         let count = keyframes.dims().first().copied().unwrap_or(0);
         if keyframes.dims() != [count, 12] || keyframes.dtype() != DType::F32 {
             return Err(bad("map.keyframes must be f32 [K, 12]".into()));

@@ -25,6 +25,11 @@ pub struct AddMapArgs {
     /// fit, no neighbouring frames; docs/scene-map.md, "Noisy depth").
     #[arg(long)]
     raw_depth: bool,
+    /// Do not measure how high wrong poses score on the map (18-59 s on 2 cores for a map
+    /// of 40-100 k points): poses near none of the network's then need 0.45 on the image
+    /// alone, as before (docs/scene-map.md, "The far threshold of each room").
+    #[arg(long)]
+    no_calibration: bool,
 }
 
 pub fn run(args: &AddMapArgs) -> anyhow::Result<()> {
@@ -33,7 +38,10 @@ pub fn run(args: &AddMapArgs) -> anyhow::Result<()> {
     let scene = net.scene_index(&name)?;
     let started = Instant::now();
     let frames = Dataset::open(&args.scene, Split::Train)?.frames;
-    let options = MapOptions { refine_noisy_depth: !args.raw_depth, ..MapOptions::default() };
+    let options = MapOptions {
+        refine_noisy_depth: !args.raw_depth,
+        ..super::map_options(!args.no_calibration)
+    };
     let map = SceneMap::build(&frames, &options)?;
     dir.save_scene(&net, scene, Some(&map), &args.scene)?;
     println!(

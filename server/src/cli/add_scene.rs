@@ -9,7 +9,6 @@ use ofvl_model::dataset::NovelViewConfig;
 use ofvl_model::net::SceneInit;
 use ofvl_model::net::finetune::{BufferConfig, FinetuneEvent};
 use ofvl_model::new_scene::{NewSceneOptions, learn_scene};
-use ofvl_model::scene_map::MapOptions;
 
 /// Fine-tune a new scene's task-specific parameters (w~ of layers whose score is >= lambda,
 /// BN, SE, head) against the frozen shared weights of BASE, and write its blob to
@@ -84,6 +83,11 @@ pub struct AddSceneArgs {
     /// uncertainty alone, and not refined).
     #[arg(long)]
     no_map: bool,
+    /// Do not measure how high wrong poses score on the map (18-59 s on 2 cores for a map
+    /// of 40-100 k points): poses near none of the network's then need 0.45 on the image
+    /// alone, as before (docs/scene-map.md, "The far threshold of each room").
+    #[arg(long)]
+    no_calibration: bool,
 }
 
 pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
@@ -117,7 +121,7 @@ pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
             offset: args.novel_view_offset,
             ..NovelViewConfig::default()
         },
-        map: (!args.no_map).then(MapOptions::default),
+        map: (!args.no_map).then(|| super::map_options(!args.no_calibration)),
     };
     let bar = ProgressBar::new(args.steps as u64);
     bar.set_style(ProgressStyle::with_template(

@@ -8,7 +8,7 @@ use clap::{Parser, Subcommand};
 use ofvl_model::dataset::Dataset;
 use ofvl_model::model_dir::ModelDir;
 use ofvl_model::net::MultiSceneNet;
-use ofvl_model::scene_map::{AlignmentOptions, SceneMap};
+use ofvl_model::scene_map::{AlignmentOptions, MapOptions, SceneMap};
 
 mod add_map;
 mod add_scene;
@@ -83,20 +83,28 @@ fn load_model(base: &Path, left_out: Option<&str>) -> anyhow::Result<(ModelDir, 
     Ok((dir, net))
 }
 
-/// The scene name a command was given, else the scene folder's own name.
+/// The default map options, with the calibration of the far threshold or without it.
+fn map_options(calibrate: bool) -> MapOptions {
+    let defaults = MapOptions::default();
+    let calibration_frames = if calibrate { defaults.calibration_frames } else { 0 };
+    MapOptions { calibration_frames, ..defaults }
+}
+
 /// What a sampled map holds, for the commands that make one: its points and the far
 /// threshold its calibration gives the service's verdict.
 fn map_summary(map: &SceneMap) -> String {
     let far = AlignmentOptions::default().for_map(map).min_correlation_far;
     match map.wrong_pose_correlation {
-        Some(wrong) => format!(
+        Some(wrong) if wrong > -1.0 => format!(
             "map of {} points, wrong poses up to {wrong:.2}: far threshold {far:.2}",
             map.len()
         ),
+        Some(_) => format!("map of {} points, no wrong pose: far threshold {far:.2}", map.len()),
         None => format!("map of {} points, not calibrated: far threshold {far:.2}", map.len()),
     }
 }
 
+/// The scene name a command was given, else the scene folder's own name.
 fn scene_name(name: Option<&str>, folder: &Path) -> anyhow::Result<String> {
     match name {
         Some(name) => Ok(name.to_owned()),
