@@ -133,6 +133,9 @@ pub struct Alignment {
     /// The fewest visible points this alignment needs (more for a pose the image alone
     /// has to carry).
     pub required_points: usize,
+    /// Whether it is within [`AlignmentOptions::near_m`] of the solver's pose, whose
+    /// threshold it then has (only such a pose can settle the descents at once).
+    pub near_solver: bool,
     /// Another pose, distinct from this one, that passed its threshold too (a room that
     /// repeats its structure aligns a view to each copy): then neither is trusted.
     pub rival: Option<Rival>,
@@ -536,7 +539,8 @@ impl Support<'_> {
     fn judge(&self, alignment: &mut Alignment, options: &AlignmentOptions) {
         let centre = alignment.pose.centre();
         let near = |support: &WorldToCamera| (centre - support.centre()).norm() <= options.near_m;
-        (alignment.required, alignment.required_points) = if self.solver.is_some_and(near) {
+        alignment.near_solver = self.solver.is_some_and(near);
+        (alignment.required, alignment.required_points) = if alignment.near_solver {
             (options.min_correlation, options.min_points)
         } else if self.hypotheses.iter().any(near) {
             (options.min_correlation_hypothesis, options.min_points)
@@ -689,9 +693,9 @@ fn descend_from(
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
     let settled = |a: &Alignment| {
-        a.passes()
-            && a.required <= options.min_correlation
-            && a.correlation >= options.settle_correlation
+        // By the support, not by the threshold: a calibrated room's far threshold can be
+        // the solver's too, and a pose the image alone carries is still looked beside.
+        a.passes() && a.near_solver && a.correlation >= options.settle_correlation
     };
     let mut aligned = Vec::new();
     for start in starts {
@@ -790,6 +794,7 @@ fn descend(
         required: options.min_correlation_far,
         points: finest.points,
         required_points: options.min_points_far.max(options.min_points),
+        near_solver: false,
         rival: None,
     })
 }
@@ -868,6 +873,7 @@ mod tests {
             required: 0.25,
             points: 5000,
             required_points: 1000,
+            near_solver: true,
             rival: None,
         }
     }
