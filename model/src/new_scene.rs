@@ -169,11 +169,8 @@ pub fn test_frames(
     max: Option<usize>,
 ) -> Result<Vec<crate::dataset::Frame>, Error> {
     let frames = Dataset::open(dataset, Split::Test)?.frames;
-    Ok(match max.filter(|&m| m > 0 && m < frames.len()) {
-        Some(max) => {
-            let stride = frames.len() as f64 / max as f64;
-            (0..max).map(|i| frames[(i as f64 * stride) as usize].clone()).collect()
-        }
+    Ok(match max.filter(|&m| m > 0) {
+        Some(max) => crate::dataset::evenly_spread(&frames, max),
         None => frames,
     })
 }

@@ -41,6 +41,17 @@ pub use seven_scenes::{CALIBRATION_FILE, Calibration};
 
 use crate::Error;
 
+/// At most `count` of `items`, evenly spread over them in order (all of them when there are
+/// no more than `count`).
+pub fn evenly_spread<T: Clone>(items: &[T], count: usize) -> Vec<T> {
+    let count = count.min(items.len());
+    if count == 0 {
+        return Vec::new();
+    }
+    let stride = items.len() as f64 / count as f64;
+    (0..count).map(|i| items[(i as f64 * stride) as usize].clone()).collect()
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Split {
     Train,

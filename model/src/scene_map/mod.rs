@@ -30,7 +30,7 @@ pub use calibration::wrong_pose_correlation;
 pub use gray::GrayImage;
 
 use crate::Error;
-use crate::dataset::Frame;
+use crate::dataset::{Frame, evenly_spread};
 use crate::pose::WorldToCamera;
 use depth::{CLEAN_NOISE_M, NoisyDepth, Surface, surface_depth};
 
@@ -193,30 +193,30 @@ impl SceneMap {
             })
             .collect::<Result<_, _>>()?;
         let mut voxel = options.voxel_m;
-        loop {
+        let kept = loop {
             let kept = strongest_per_voxel(&samples, voxel);
             if kept.len() <= options.max_points {
-                let mut map = SceneMap {
-                    points: kept.iter().map(|&i| samples[i].point).collect(),
-                    intensity: kept.iter().map(|&i| samples[i].intensity).collect(),
-                    intensity_coarse: kept.iter().map(|&i| samples[i].intensity_coarse).collect(),
-                    detail: kept.iter().map(|&i| samples[i].detail).collect(),
-                    focal_px,
-                    keyframes,
-                    wrong_pose_correlation: None,
-                    views: LazyViews::default(),
-                };
-                let calibration = calibration_frames(frames, options);
-                if !calibration.is_empty() {
-                    // The service's options: the verdict that the threshold is for.
-                    let options = AlignmentOptions::default();
-                    map.wrong_pose_correlation =
-                        calibration::calibrate(&map, &calibration, &options)?;
-                }
-                return Ok(map);
+                break kept;
             }
             voxel *= 1.25;
+        };
+        let mut map = SceneMap {
+            points: kept.iter().map(|&i| samples[i].point).collect(),
+            intensity: kept.iter().map(|&i| samples[i].intensity).collect(),
+            intensity_coarse: kept.iter().map(|&i| samples[i].intensity_coarse).collect(),
+            detail: kept.iter().map(|&i| samples[i].detail).collect(),
+            focal_px,
+            keyframes,
+            wrong_pose_correlation: None,
+            views: LazyViews::default(),
+        };
+        let calibration = calibration_frames(frames, options);
+        if !calibration.is_empty() {
+            // The service's options: the verdict that the threshold is for.
+            let options = AlignmentOptions::default();
+            map.wrong_pose_correlation = calibration::calibrate(&map, &calibration, &options)?;
         }
+        Ok(map)
     }
 
     pub fn len(&self) -> usize {
@@ -374,12 +374,7 @@ fn calibration_frames<'a>(frames: &'a [Frame], options: &MapOptions) -> Vec<&'a 
     } else {
         frames.iter().collect()
     };
-    let wanted = options.calibration_frames.min(unsampled.len());
-    if wanted == 0 {
-        return Vec::new();
-    }
-    let stride = unsampled.len() as f64 / wanted as f64;
-    (0..wanted).map(|i| unsampled[(i as f64 * stride) as usize]).collect()
+    evenly_spread(&unsampled, options.calibration_frames)
 }
 
 /// A keyframe as stored: rotation rows, then translation.
