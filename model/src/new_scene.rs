@@ -99,7 +99,7 @@ pub fn learn_scene(
     init: SceneInit,
     dataset: &Path,
     options: &NewSceneOptions,
-    on_progress: impl FnMut(FinetuneEvent) -> ControlFlow<()>,
+    mut on_progress: impl FnMut(FinetuneEvent) -> ControlFlow<()>,
 ) -> Result<LearnedScene, Error> {
     if net.scenes().iter().any(|s| s == name) {
         return Err(Error::InvalidInput(format!("the model already has a scene {name:?}")));
@@ -157,9 +157,16 @@ pub fn learn_scene(
         ..FinetuneConfig::default()
     };
     let report =
-        add_scene(net, name, init, centre, source.as_mut(), &heldout, &config, on_progress)?;
+        add_scene(net, name, init, centre, source.as_mut(), &heldout, &config, &mut on_progress)?;
     let sampling = Instant::now();
-    let map = options.map.as_ref().map(|o| SceneMap::build(&all_frames, o)).transpose()?;
+    let map = match &options.map {
+        Some(map_options) => match on_progress(FinetuneEvent::Mapping { frames: all_frames.len() })
+        {
+            ControlFlow::Continue(()) => Some(SceneMap::build(&all_frames, map_options)?),
+            ControlFlow::Break(()) => None,
+        },
+        None => None,
+    };
     Ok(LearnedScene { report, map, map_time: sampling.elapsed() })
 }
 
@@ -204,13 +211,19 @@ mod tests {
             }),
             ..NewSceneOptions::default()
         };
+        let mut mapping = Vec::new();
         let learned =
-            learn_scene(&mut net, "room", SceneInit::FromScene(0), &scene, &options, |_| {
+            learn_scene(&mut net, "room", SceneInit::FromScene(0), &scene, &options, |event| {
+                if let FinetuneEvent::Mapping { frames } = event {
+                    mapping.push(frames);
+                }
                 ControlFlow::Continue(())
             })
             .unwrap();
         let report = learned.report;
         assert!(learned.map.is_some_and(|m| !m.is_empty()), "the default samples a map");
+        // The map's phase is announced once, with every training frame (2 sequences of 12).
+        assert_eq!(mapping, [24]);
         assert_eq!(net.scenes(), ["base", "room"]);
         assert_eq!(report.steps, 30);
         assert!(report.best_heldout_error.is_some_and(f32::is_finite));
@@ -228,6 +241,18 @@ mod tests {
         .unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         assert!((0..20).filter(|_| novel.random(&mut rng).is_some()).count() >= 5);
+
+        // A caller that stops while the map is due gets the scene without one.
+        let stopped = NewSceneOptions { max_steps: 2, ..options.clone() };
+        let learned =
+            learn_scene(&mut net, "stopped", SceneInit::FromScene(0), &scene, &stopped, |event| {
+                match event {
+                    FinetuneEvent::Mapping { .. } => ControlFlow::Break(()),
+                    _ => ControlFlow::Continue(()),
+                }
+            })
+            .unwrap();
+        assert!(learned.map.is_none());
 
         let wrong = NewSceneOptions { novel_view_share: 1.5, ..options };
         let refused =

@@ -135,6 +135,13 @@ fn a_calibration_out_of_range_is_refused() {
         let error = SceneMap::from_blob(&blob(&tensors), origin).unwrap_err().to_string();
         assert!(error.contains("map.wrong_pose_correlation"), "{error}");
     }
+    // A map's optional part alone is a map that lost the rest, not a blob without a map.
+    for part in ["map.wrong_pose_correlation", "map.intensity_coarse"] {
+        let mut lone = map.tensors().unwrap();
+        lone.retain(|name, _| name == part);
+        let error = SceneMap::from_blob(&blob(&lone), origin).unwrap_err().to_string();
+        assert!(error.contains(&format!("{part} without a map")), "{error}");
+    }
 }
 
 #[test]

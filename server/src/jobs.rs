@@ -441,6 +441,14 @@ impl Run<'_> {
                         }
                         return self.flow();
                     }
+                    FinetuneEvent::Mapping { frames } => {
+                        *lock(&self.link.progress) = Some(json!({
+                            "phase": "mapping",
+                            "training_frames": frames,
+                            "elapsed_s": elapsed,
+                        }));
+                        return self.flow();
+                    }
                     FinetuneEvent::Step(p) => p,
                 };
                 heldout_error = p.heldout_error.or(heldout_error);

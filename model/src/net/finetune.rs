@@ -107,6 +107,10 @@ pub enum FinetuneEvent<'a> {
     /// Time for a checkpoint ([`FinetuneConfig::checkpoint_every`]): the scene's current
     /// tensors, to export, and how far training is.
     Checkpoint { net: &'a MultiSceneNet, scene: usize, at: ResumePoint },
+    /// Training is over and [`crate::new_scene::learn_scene`] samples the scene's map from
+    /// `frames` training frames (tens of seconds: most of it the calibration's descents);
+    /// `Break` skips the map, for a caller that is stopping.
+    Mapping { frames: usize },
 }
 
 /// How far an interrupted fine-tune had come: with a checkpoint of the scene's tensors, what

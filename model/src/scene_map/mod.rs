@@ -274,7 +274,16 @@ impl SceneMap {
             return Err(Error::bad_file(origin, format!("unexpected map tensor {name}")));
         }
         if parts.iter().all(Option::is_none) {
-            return Ok(None);
+            // An optional part alone is a map that lost its points, not a blob without one.
+            return match (&coarse, &wrong) {
+                (None, None) => Ok(None),
+                (Some(_), _) => {
+                    Err(Error::bad_file(origin, format!("{INTENSITY_COARSE} without a map")))
+                }
+                (None, Some(_)) => {
+                    Err(Error::bad_file(origin, format!("{WRONG_POSE_CORRELATION} without a map")))
+                }
+            };
         }
         let [Some(points), Some(intensity), Some(detail), Some(focal), Some(keyframes)] = parts
         else {

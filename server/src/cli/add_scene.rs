@@ -136,6 +136,10 @@ pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
             }
             FinetuneEvent::Step(progress) => progress,
             FinetuneEvent::Checkpoint { .. } => return ControlFlow::Continue(()),
+            FinetuneEvent::Mapping { frames } => {
+                bar.set_message(format!("sampling the map from {frames} training frames"));
+                return ControlFlow::Continue(());
+            }
         };
         bar.set_position(progress.step as u64);
         if let Some(e) = progress.heldout_error {
