@@ -92,7 +92,8 @@ impl Default for NewSceneOptions {
 }
 
 /// Adds scene `name` to `net`, trained on the training split of `dataset`, then samples its
-/// map from all training frames. The callback may stop training early (cancellation).
+/// map from all training frames. The callback may stop training early (cancellation), and
+/// skip the map when it stops at [`FinetuneEvent::Mapping`].
 pub fn learn_scene(
     net: &mut MultiSceneNet,
     name: &str,
