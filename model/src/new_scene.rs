@@ -160,13 +160,12 @@ pub fn learn_scene(
     let report =
         add_scene(net, name, init, centre, source.as_mut(), &heldout, &config, &mut on_progress)?;
     let sampling = Instant::now();
+    let mapping = FinetuneEvent::Mapping { frames: all_frames.len() };
     let map = match &options.map {
-        Some(map_options) => match on_progress(FinetuneEvent::Mapping { frames: all_frames.len() })
-        {
-            ControlFlow::Continue(()) => Some(SceneMap::build(&all_frames, map_options)?),
-            ControlFlow::Break(()) => None,
-        },
-        None => None,
+        Some(map_options) if on_progress(mapping).is_continue() => {
+            Some(SceneMap::build(&all_frames, map_options)?)
+        }
+        _ => None,
     };
     Ok(LearnedScene { report, map, map_time: sampling.elapsed() })
 }

@@ -275,14 +275,12 @@ impl SceneMap {
         }
         if parts.iter().all(Option::is_none) {
             // An optional part alone is a map that lost its points, not a blob without one.
-            return match (&coarse, &wrong) {
-                (None, None) => Ok(None),
-                (Some(_), _) => {
-                    Err(Error::bad_file(origin, format!("{INTENSITY_COARSE} without a map")))
-                }
-                (None, Some(_)) => {
-                    Err(Error::bad_file(origin, format!("{WRONG_POSE_CORRELATION} without a map")))
-                }
+            let lone = [(INTENSITY_COARSE, &coarse), (WRONG_POSE_CORRELATION, &wrong)]
+                .into_iter()
+                .find_map(|(name, part)| part.as_ref().map(|_| name));
+            return match lone {
+                None => Ok(None),
+                Some(name) => Err(Error::bad_file(origin, format!("{name} without a map"))),
             };
         }
         let [Some(points), Some(intensity), Some(detail), Some(focal), Some(keyframes)] = parts
