@@ -4,7 +4,8 @@
 //! pose is reported when the map's detail agrees with the image there. Also the
 //! evaluation of a scene's test split, which runs exactly this path per frame.
 
-use std::time::Instant;
+use std::ops::ControlFlow;
+use std::time::{Duration, Instant};
 
 use candle_core::{Device, Tensor};
 use image::RgbImage;
@@ -37,6 +38,19 @@ pub struct LocalizeOptions {
     /// The other poses the prediction supports, tried as alignment starts when the solver's
     /// pose does not align (scenes with a map only).
     pub hypotheses: HypothesisOptions,
+    /// Milliseconds from the start of a localization after which the search against the
+    /// map starts nothing new ([`Query::with_deadline`]): a frame not found and checked by
+    /// then is `out_of_time`. `None`: the search runs to its end (seconds for a view the
+    /// network does not know, docs/scene-map.md).
+    #[serde(default)]
+    pub time_budget_ms: Option<u64>,
+}
+
+impl LocalizeOptions {
+    /// When a localization that started at `started` must stop searching, if it must.
+    pub fn deadline(&self, started: Instant) -> Option<Instant> {
+        self.time_budget_ms.map(|ms| started + Duration::from_millis(ms))
+    }
 }
 
 impl Default for LocalizeOptions {
@@ -46,6 +60,7 @@ impl Default for LocalizeOptions {
             max_inlier_sigma_m: 0.15,
             alignment: AlignmentOptions::default(),
             hypotheses: HypothesisOptions::default(),
+            time_budget_ms: None,
         }
     }
 }
@@ -282,7 +297,8 @@ pub fn solve(
 /// Aligns the image to the map and replaces the verdict by the map's: the aligned pose when
 /// the map's detail agrees with the image, else not localized. The alignment starts from the
 /// solver's best hypothesis; when that does not align (or there is none), from the other
-/// poses the prediction supports and the map's keyframes ([`relocalize`]).
+/// poses the prediction supports and the map's keyframes ([`relocalize`]). The search
+/// stops at `deadline` ([`LocalizeOptions::deadline`]).
 pub fn check_with_map(
     estimate: &mut PoseEstimate,
     prediction: &CellPrediction,
@@ -290,19 +306,27 @@ pub fn check_with_map(
     rgb: &RgbImage,
     intrinsics: &Intrinsics,
     options: &LocalizeOptions,
+    deadline: Option<Instant>,
 ) -> Result<Option<AlignmentCheck>, Error> {
     let candidate = estimate.candidate;
     estimate.pose = None;
     // The far threshold of this room, where its map measured one.
     let alignment = options.alignment.for_map(map);
-    let query = Query::new(map, &GrayImage::from_rgb(rgb), intrinsics, &alignment);
+    let query = Query::new(map, &GrayImage::from_rgb(rgb), intrinsics, &alignment).map(|query| {
+        match deadline {
+            Some(deadline) => query.with_deadline(deadline),
+            None => query,
+        }
+    });
+    let out_of_time = || query.as_ref().is_some_and(Query::out_of_time);
     let from_solver = candidate
         .zip(query.as_ref())
         .and_then(|(start, query)| align(map, query, &start, &alignment))
         .map(|a| (a, AlignmentStart::Solver));
     let aligned = match from_solver {
         // An ambiguous view stays ambiguous: searching elsewhere could find one copy alone.
-        Some((a, _)) if a.passes() => from_solver,
+        // A pose cut short by the deadline leaves no time for a search.
+        Some((a, _)) if a.passes() || a.cut_short => from_solver,
         _ => {
             let searched = match &query {
                 Some(query) => {
@@ -325,10 +349,14 @@ pub fn check_with_map(
             })
         }
     };
+    let budget_ms = options.time_budget_ms.unwrap_or_default();
     let Some((aligned, start)) = aligned else {
-        estimate.verdict = Verdict::NotLocalized {
-            reason: NotLocalizedReason::MapNotVisible { required: alignment.min_points },
+        let reason = if out_of_time() {
+            NotLocalizedReason::OutOfTime { budget_ms }
+        } else {
+            NotLocalizedReason::MapNotVisible { required: alignment.min_points }
         };
+        estimate.verdict = Verdict::NotLocalized { reason };
         return Ok(None);
     };
     let check = AlignmentCheck {
@@ -347,6 +375,9 @@ pub fn check_with_map(
                 rival_distance_m: rival.distance_m,
             },
         }
+    } else if !aligned.trusted() && out_of_time() {
+        // The search stopped before it could find this pose, or a better one, or a copy.
+        Verdict::NotLocalized { reason: NotLocalizedReason::OutOfTime { budget_ms } }
     } else if aligned.scores_enough() && !aligned.sees_enough() {
         // Too little of the map in view for a pose that the image alone has to carry.
         Verdict::NotLocalized {
@@ -378,8 +409,11 @@ pub fn localize(
     let predicted = Instant::now();
     let mut estimate = solve(&prediction, options)?;
     let solved = Instant::now();
+    let deadline = options.deadline(start);
     let alignment = match scene.map {
-        Some(map) => check_with_map(&mut estimate, &prediction, map, rgb, intrinsics, options)?,
+        Some(map) => {
+            check_with_map(&mut estimate, &prediction, map, rgb, intrinsics, options, deadline)?
+        }
         None => None,
     };
     let done = Instant::now();
@@ -432,24 +466,33 @@ pub struct Evaluation {
 }
 
 /// Localizes every frame and compares with its ground-truth pose. `on_frame` is called after
-/// each frame (progress reporting).
+/// each frame (progress reporting); when it breaks, the evaluation ends there and covers the
+/// frames so far (a cancelled job stops within one frame).
 pub fn evaluate(
     scene: &SceneModel<'_>,
     frames: &[Frame],
     options: &LocalizeOptions,
     extra_thresholds: &[Threshold],
-    mut on_frame: impl FnMut(usize, &FrameResult),
+    mut on_frame: impl FnMut(usize, &FrameResult) -> ControlFlow<()>,
 ) -> Result<Evaluation, Error> {
     let mut results = Vec::with_capacity(frames.len());
     for (index, frame) in frames.iter().enumerate() {
         let started = Instant::now();
         let rgb = frame.load_color()?;
+        // As the service counts it: from a decoded image.
+        let deadline = options.deadline(Instant::now());
         let prediction = predict(scene.net, &rgb, &frame.intrinsics)?;
         let mut estimate = solve(&prediction, options)?;
         let alignment = match scene.map {
-            Some(map) => {
-                check_with_map(&mut estimate, &prediction, map, &rgb, &frame.intrinsics, options)?
-            }
+            Some(map) => check_with_map(
+                &mut estimate,
+                &prediction,
+                map,
+                &rgb,
+                &frame.intrinsics,
+                options,
+                deadline,
+            )?,
             None => None,
         };
         let time_ms = started.elapsed().as_secs_f64() * 1e3;
@@ -472,8 +515,11 @@ pub fn evaluate(
             refused,
             time_ms,
         };
-        on_frame(index, &result);
+        let flow = on_frame(index, &result);
         results.push(result);
+        if flow.is_break() {
+            break;
+        }
     }
     let errors: Vec<Option<PoseError>> = results.iter().map(|r| r.error).collect();
     Ok(Evaluation { summary: summarize(&errors, extra_thresholds), frames: results })

@@ -2,16 +2,18 @@
 //! scene blob and read back, and the alignment that refines a solver's pose against it and
 //! decides whether it can be trusted.
 
+use std::ops::ControlFlow;
 use std::path::PathBuf;
+use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use ofvl_model::camera::Intrinsics;
 use ofvl_model::dataset::{Dataset, Frame, Split};
 use ofvl_model::localize::{
-    AlignmentStart, CellPrediction, LocalizeOptions, check_with_map, solve,
+    AlignmentStart, CellPrediction, LocalizeOptions, SceneModel, check_with_map, evaluate, solve,
 };
-use ofvl_model::net::{MultiSceneNet, NetConfig, export};
+use ofvl_model::net::{InferenceNet, MultiSceneNet, NetConfig, export};
 use ofvl_model::pose::metrics::pose_error;
 use ofvl_model::pose::{CameraPose, NotLocalizedReason, Verdict, WorldToCamera};
 use ofvl_model::scene_map::{
@@ -291,9 +293,10 @@ fn the_map_decides_the_verdict() {
         estimate.verdict,
         Verdict::NotLocalized { reason: NotLocalizedReason::UncertainCoordinates { .. } }
     ));
-    let check = check_with_map(&mut estimate, &prediction, &map, &rgb, &frame.intrinsics, &options)
-        .unwrap()
-        .unwrap();
+    let check =
+        check_with_map(&mut estimate, &prediction, &map, &rgb, &frame.intrinsics, &options, None)
+            .unwrap()
+            .unwrap();
     assert_eq!(estimate.verdict, Verdict::Localized, "{check:?}");
     let error = pose_error(&estimate.pose.unwrap().isometry(), &frame.pose);
     assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
@@ -302,9 +305,16 @@ fn the_map_decides_the_verdict() {
     let other = &train_frames(&scenes[1])[15];
     let other_rgb = other.load_color().unwrap();
     let mut estimate = solve(&prediction, &options).unwrap();
-    let check =
-        check_with_map(&mut estimate, &prediction, &map, &other_rgb, &frame.intrinsics, &options)
-            .unwrap();
+    let check = check_with_map(
+        &mut estimate,
+        &prediction,
+        &map,
+        &other_rgb,
+        &frame.intrinsics,
+        &options,
+        None,
+    )
+    .unwrap();
     assert!(estimate.pose.is_none(), "{check:?}");
     assert!(matches!(
         estimate.verdict,
@@ -316,7 +326,7 @@ fn the_map_decides_the_verdict() {
 }
 
 #[test]
-fn a_pose_the_solver_missed_is_found_among_the_other_hypotheses() {
+fn a_pose_the_solver_missed_is_found_among_the_other_hypotheses_within_the_time_budget() {
     let (_dir, scenes) = rooms();
     let frames = train_frames(&scenes[0]);
     // No keyframes: only the network's other hypotheses can lead the search to the truth.
@@ -338,15 +348,37 @@ fn a_pose_the_solver_missed_is_found_among_the_other_hypotheses() {
     let mut estimate = solve(&prediction, &options).unwrap();
     let solver = camera_to_world(&estimate.candidate.unwrap());
     assert!(pose_error(&solver, &frame.pose).translation_m > 0.5, "the solver follows the shift");
-    let check = check_with_map(&mut estimate, &prediction, &map, &rgb, &frame.intrinsics, &options)
-        .unwrap()
-        .unwrap();
+    let check =
+        check_with_map(&mut estimate, &prediction, &map, &rgb, &frame.intrinsics, &options, None)
+            .unwrap()
+            .unwrap();
     assert_eq!(
         (estimate.verdict.clone(), check.start),
         (Verdict::Localized, AlignmentStart::Search)
     );
     let error = pose_error(&estimate.pose.unwrap().isometry(), &frame.pose);
     assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
+
+    // A deadline that has passed stops the search before it starts: out of time, no pose.
+    let budget = LocalizeOptions { time_budget_ms: Some(0), ..options.clone() };
+    let mut estimate = solve(&prediction, &budget).unwrap();
+    let deadline = budget.deadline(Instant::now());
+    check_with_map(&mut estimate, &prediction, &map, &rgb, &frame.intrinsics, &budget, deadline)
+        .unwrap();
+    assert!(estimate.pose.is_none());
+    assert_eq!(
+        estimate.verdict,
+        Verdict::NotLocalized { reason: NotLocalizedReason::OutOfTime { budget_ms: 0 } }
+    );
+    // A budget the search fits in changes nothing.
+    let budget = LocalizeOptions { time_budget_ms: Some(600_000), ..options };
+    let mut estimate = solve(&prediction, &budget).unwrap();
+    let deadline = budget.deadline(Instant::now());
+    check_with_map(&mut estimate, &prediction, &map, &rgb, &frame.intrinsics, &budget, deadline)
+        .unwrap();
+    assert_eq!(estimate.verdict, Verdict::Localized);
+    let within = pose_error(&estimate.pose.unwrap().isometry(), &frame.pose);
+    assert_eq!(within, error);
 }
 
 /// A wall at z = 4 m, 16 m wide and 3 m high, of 5 cm squares of random brightness; with
@@ -416,29 +448,35 @@ fn a_view_of_wallpaper_that_repeats_is_ambiguous() {
         0.05,
         1.0,
     ));
-    let support = Support { solver: None, hypotheses: std::slice::from_ref(&hypothesis) };
-    let align_view = |period| {
+    let hypotheses = std::slice::from_ref(&hypothesis);
+    let support = Support { solver: None, hypotheses };
+    let align_view = |period, support: &Support<'_>| {
         let map = wall_map(&k, period);
         let image = GrayImage::from_rgb(&wall_view(0.2, &k, period));
         let query = Query::new(&map, &image, &k, &options).unwrap();
-        relocalize(&map, &query, &support, &options).unwrap()
+        relocalize(&map, &query, support, &options).unwrap()
     };
 
     // A wall that never repeats: the pose is found and trusted (one plane seen head-on
     // leaves a shift along it and a turn about the other axis nearly interchangeable, so
     // centimetres, not millimetres).
-    let unique = align_view(None);
+    let unique = align_view(None, &support);
     assert!(unique.trusted(), "{unique:?}");
     let error = pose_error(&camera_to_world(&unique.pose), &camera_to_world(&truth));
     assert!(error.translation_m < 0.04 && error.rotation_deg < 0.5, "{error:?}");
 
     // Wallpaper that repeats every 0.5 m: the view fits each copy as well, and is refused.
-    let repeating = align_view(Some(10));
-    assert!(repeating.passes(), "{repeating:?}");
-    let rival = repeating.rival.expect("a copy a period along");
-    let periods = rival.distance_m / 0.5;
-    assert!(periods > 0.5 && (periods - periods.round()).abs() < 0.1, "{rival:?}");
-    assert!(!repeating.trusted());
+    // So too when the search's pose is near the solver's and scores high: a pose found by
+    // the search is always looked beside, never settled at once.
+    let near_solver = Support { solver: Some(&hypothesis), hypotheses };
+    for support in [support, near_solver] {
+        let repeating = align_view(Some(10), &support);
+        assert!(repeating.passes(), "{repeating:?}");
+        let rival = repeating.rival.expect("a copy a period along");
+        let periods = rival.distance_m / 0.5;
+        assert!(periods > 0.5 && (periods - periods.round()).abs() < 0.1, "{rival:?}");
+        assert!(!repeating.trusted());
+    }
 }
 
 #[test]
@@ -458,4 +496,26 @@ fn wrong_poses_match_well_only_where_the_wallpaper_repeats() {
     // A copy of the view a period along fits as well as the truth.
     assert!(repeating > options.min_correlation_far, "{repeating}");
     assert!(unique < options.min_correlation, "{unique}");
+}
+
+#[test]
+fn an_evaluation_ends_where_its_caller_stops_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let config =
+        SynthConfig { width: 96, height: 64, frames_per_sequence: 4, ..SynthConfig::default() };
+    let scene = write_dataset(dir.path(), 1, 7, &config, &|| {}).unwrap().remove(0);
+    let frames = Dataset::open(&scene, Split::Test).unwrap().frames;
+    assert!(frames.len() >= 3);
+    let net = MultiSceneNet::new(NetConfig::tiny(), &["room"], 0, &Device::Cpu).unwrap();
+    let net = InferenceNet::new(&net, 0, DType::F32).unwrap();
+    let model = SceneModel { net: &net, map: None };
+    let options = LocalizeOptions::default();
+    let mut seen = Vec::new();
+    let evaluation = evaluate(&model, &frames, &options, &[], |index, _| {
+        seen.push(index);
+        if index == 1 { ControlFlow::Break(()) } else { ControlFlow::Continue(()) }
+    })
+    .unwrap();
+    assert_eq!(seen, [0, 1]);
+    assert_eq!((evaluation.frames.len(), evaluation.summary.frames), (2, 2));
 }

@@ -548,8 +548,12 @@ impl Run<'_> {
                 "evaluated": i + 1,
                 "frames": total,
             }));
+            self.flow()
         })
         .map_err(|e| e.to_string())?;
+        if self.link.cancel.load(Ordering::Relaxed) {
+            return Ok(Outcome::Cancelled);
+        }
         let summary = serde_json::to_value(&evaluation.summary).expect("summary serializes");
         Ok(Outcome::Done {
             blob,

@@ -50,7 +50,7 @@ async fn start(access: AccessPolicy) -> Service {
             max_minutes: None,
             eval_frames: None,
         },
-        localize_permits: tokio::sync::Semaphore::new(1),
+        localize_permits: Arc::new(tokio::sync::Semaphore::new(1)),
         registry: registry.clone(),
     });
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();

@@ -159,6 +159,18 @@ async fn bad_inputs_get_documented_errors() {
             "invalid_intrinsics",
         ),
         (
+            "intrinsics that are not numbers",
+            post_image(format!("{localize}?fx=wide"), "image/png", png.clone()).await.unwrap(),
+            StatusCode::BAD_REQUEST,
+            "bad_request",
+        ),
+        (
+            "a time budget of nothing",
+            post_image(format!("{localize}?budget_ms=0"), "image/png", png.clone()).await.unwrap(),
+            StatusCode::BAD_REQUEST,
+            "bad_request",
+        ),
+        (
             "no token",
             client
                 .post(service.at("/v1/scenes"))

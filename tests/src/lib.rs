@@ -2,6 +2,7 @@
 //! one of them, and the real service on an ephemeral port over a fresh catalogue (a SQLite
 //! file, or a fresh schema on the PostgreSQL server at `OFVL_TEST_POSTGRES_URL`).
 
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
@@ -79,7 +80,7 @@ pub fn tiny_base_model(scene: &Path, out: &Path) {
         &frames,
         &LocalizeOptions::default(),
         &[],
-        |_, _| {},
+        |_, _| ControlFlow::Continue(()),
     )
     .unwrap();
     dir.write_evaluation("base-room", &evaluation).unwrap();
@@ -141,7 +142,7 @@ impl Service {
                 max_minutes: Some(2.0),
                 eval_frames: Some(4),
             },
-            localize_permits: tokio::sync::Semaphore::new(2),
+            localize_permits: Arc::new(tokio::sync::Semaphore::new(2)),
             registry: registry.clone(),
         });
         let (stop, stopped) = tokio::sync::watch::channel(false);

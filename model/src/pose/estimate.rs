@@ -98,6 +98,11 @@ pub enum NotLocalizedReason {
         /// How far apart the two camera centres are (metres).
         rival_distance_m: f64,
     },
+    /// The time budget for the query ran out before a pose was found and checked: a pose
+    /// that still needed the look for a rival copy of the view is not reported.
+    OutOfTime {
+        budget_ms: u64,
+    },
 }
 
 impl fmt::Display for NotLocalizedReason {
@@ -142,6 +147,9 @@ impl fmt::Display for NotLocalizedReason {
                     "ambiguous view: it matches the map at two poses {rival_distance_m:.2} m apart \
                      (correlation {correlation:.2} and {rival_correlation:.2})"
                 )
+            }
+            NotLocalizedReason::OutOfTime { budget_ms } => {
+                write!(f, "no pose checked within the time budget of {budget_ms} ms")
             }
         }
     }

@@ -4,6 +4,8 @@
 //! pyramid, coarse to fine; each step's visible points are those nearest the camera in
 //! their 4-pixel bin (a z-buffer), so surfaces behind others do not pull.
 
+use std::time::Instant;
+
 use nalgebra::{SMatrix, SVector, Vector3, Vector6};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -60,11 +62,12 @@ pub struct AlignmentOptions {
     /// ([`AlignmentOptions::for_map`]): a room without repeated texture has no wrong pose
     /// near 0.45, and right poses of its plain views score 0.05-0.45 (docs/scene-map.md).
     pub wrong_pose_margin: f64,
-    /// A pose that passes near the solver's with this correlation ends the descents at once,
-    /// unchecked against the remaining starts and the look beside ([`RIVAL_SHIFTS_M`]).
-    /// Not lowered by a room's calibration, which counts copies of a view, not near misses:
-    /// settling at room-a3's 0.40 reported a pose 5 cm off at 0.43 where the look beside
-    /// had found one within 5 cm at 0.54.
+    /// A pose that the descents from the solver's pose ([`align`]) bring to this
+    /// correlation near the solver's ends them at once, unchecked against the remaining
+    /// starts and the look beside ([`RIVAL_SHIFTS_M`]); a pose from [`relocalize`]'s search
+    /// never does. Not lowered by a room's calibration, which counts copies of a view, not
+    /// near misses: settling at room-a3's 0.40 reported a pose 5 cm off at 0.43 where the
+    /// look beside had found one within 5 cm at 0.54.
     pub settle_correlation: f64,
     pub near_m: f64,
     /// Two aligned poses whose camera centres are farther apart than this (metres), or
@@ -139,6 +142,10 @@ pub struct Alignment {
     /// Another pose, distinct from this one, that passed its threshold too (a room that
     /// repeats its structure aligns a view to each copy): then neither is trusted.
     pub rival: Option<Rival>,
+    /// The query's deadline ([`Query::with_deadline`]) passed before this pose, which had
+    /// not settled, was checked against every start and beside it: never trusted, since
+    /// the check it missed is what catches a copy of the view.
+    pub cut_short: bool,
 }
 
 /// The other passing pose of an ambiguous view.
@@ -165,9 +172,10 @@ impl Alignment {
         self.points >= self.required_points
     }
 
-    /// Whether the verdict trusts this pose: it passes and no distinct pose passed too.
+    /// Whether the verdict trusts this pose: it passes, no distinct pose passed too, and
+    /// the search was not cut short before it could find one.
     pub fn trusted(&self) -> bool {
-        self.passes() && self.rival.is_none()
+        self.passes() && self.rival.is_none() && !self.cut_short
     }
 }
 
@@ -217,10 +225,12 @@ fn pyramid(image: &GrayImage, k: &Intrinsics, focal_px: f64, levels: usize) -> V
 }
 
 /// A query image prepared for alignment against one map: its pyramid at the map's scale and
-/// the finest level's detail, built once for every start that is tried.
+/// the finest level's detail, built once for every start that is tried, and when the
+/// search for its pose must stop.
 pub struct Query {
     levels: Vec<Level>,
     detail: GrayImage,
+    deadline: Option<Instant>,
 }
 
 impl Query {
@@ -233,7 +243,20 @@ impl Query {
     ) -> Option<Query> {
         let levels = pyramid(image, k, f64::from(map.focal_px), options.levels.max(1));
         let detail = detail_image(&levels.first()?.image);
-        Some(Query { levels, detail })
+        Some(Query { levels, detail, deadline: None })
+    }
+
+    /// This query with a time limit: once `deadline` passes, [`align`] and [`relocalize`]
+    /// start no more descents or searches and return the best pose so far, trusted only if
+    /// it had settled ([`Alignment::cut_short`]). The work under way finishes first, so
+    /// the answer comes at most one descent or one stage of the search late.
+    pub fn with_deadline(self, deadline: Instant) -> Query {
+        Query { deadline: Some(deadline), ..self }
+    }
+
+    /// Whether the deadline, if any, has passed.
+    pub fn out_of_time(&self) -> bool {
+        self.deadline.is_some_and(|deadline| Instant::now() >= deadline)
     }
 
     fn coarsest(&self) -> (usize, &Level) {
@@ -568,7 +591,8 @@ pub fn align(
     };
     let turns = search_turns(map, level, start, &search, min_points(options, coarsest));
     let support = Support { solver: Some(start), hypotheses: &[] };
-    descend_from(map, query, turns.into_iter().map(|(_, turn)| turn), &support, options)
+    let turns = turns.into_iter().map(|(_, turn)| turn);
+    descend_from(map, query, turns, &support, Settle::Now, options)
 }
 
 /// Aligns `query` to `map` from many rough starts: the search around each of the network's
@@ -591,6 +615,7 @@ pub fn relocalize(
         .hypotheses
         .iter()
         .chain(&map.keyframes)
+        .take_while(|_| !query.out_of_time())
         .flat_map(|start| search_turns(map, level, start, &search, min_points))
         .collect();
     // Best first; the sort is stable, so ties keep the order of the starts.
@@ -600,6 +625,7 @@ pub fn relocalize(
         best_first(
             turns
                 .into_iter()
+                .take_while(|_| !query.out_of_time())
                 .filter_map(|(_, turn)| refine_coarsest(map, level, turn, min_points, options)),
             keep,
         )
@@ -614,13 +640,21 @@ pub fn relocalize(
     // They are found only once the network's descents have not settled: the climbs and
     // their finer ranking take seconds.
     let from_views = std::iter::once_with(|| {
-        if options.retrieved_views == 0 {
+        if options.retrieved_views == 0 || query.out_of_time() {
             return Vec::new();
         }
         let finest = &query.levels[0];
-        let views = map.views().starts(map, &finest.image, &finest.k, options.retrieved_views);
+        let out_of_time = || query.out_of_time();
+        let views = map.views().starts(
+            map,
+            &finest.image,
+            &finest.k,
+            options.retrieved_views,
+            &out_of_time,
+        );
         let retrieved = views
             .iter()
+            .take_while(|_| !query.out_of_time())
             .flat_map(|view| search_turns(map, level, view, &search, min_points))
             .collect();
         // Climbed views that look alike on thumbnails and on the coarsest level (the same
@@ -631,7 +665,12 @@ pub fn relocalize(
         ranked_finer(map, query, refined_views, RETRIEVED_DESCENTS, options)
     })
     .flatten();
-    descend_from(map, query, from_network.into_iter().chain(from_views), support, options)
+    // No pose of the search settles: the solver's own did not align, so the network
+    // vouches for none of them as it does for the solver's. Each is checked against every
+    // start and beside it (base room c3: two poses 21 and 40 cm off, a copy of the view
+    // along its stripes, had settled at 0.83; the look beside alone caught one of them).
+    let starts = from_network.into_iter().chain(from_views);
+    descend_from(map, query, starts, support, Settle::Never, options)
 }
 
 /// The best `keep` of `poses` by the brightness correlation a descent from each reaches on
@@ -649,7 +688,7 @@ fn ranked_finer(
         return poses.take(keep).collect();
     };
     let level = &query.levels[finer];
-    let scored = poses.filter_map(|pose| {
+    let scored = poses.take_while(|_| !query.out_of_time()).filter_map(|pose| {
         let (_, sums) = descend_level(map, level, pose, min_points(options, finer), 1, options)?;
         Some((correlation(&sums.pairs), pose))
     });
@@ -679,17 +718,26 @@ const RETRIEVED_DESCENTS: usize = 3;
 /// How many turns per full descent [`relocalize`] refines on the coarsest level.
 const PRE_RANKED_PER_START: usize = 4;
 
-/// Descents from `starts` in order, and the answer among them ([`answer`]). A pose that
-/// passes near the solver's with [`AlignmentOptions::settle_correlation`] ends the
-/// descents at once; a weaker one, or one that only the image vouches for, is checked
-/// against the remaining starts and then beside it ([`RIVAL_SHIFTS_M`]): a better pose
-/// there replaces it (a descent can stop one period of a texture short of the truth), an
-/// about equal one makes the view ambiguous.
+/// Whether a pose that passes near the solver's pose with
+/// [`AlignmentOptions::settle_correlation`] is [`descend_from`]'s answer at once.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Settle {
+    Now,
+    Never,
+}
+
+/// Descents from `starts` in order, and the answer among them ([`answer`]). Where `settle`
+/// allows, a pose that passes near the solver's with
+/// [`AlignmentOptions::settle_correlation`] ends the descents at once; any other passing
+/// pose is checked against the remaining starts and then beside it ([`RIVAL_SHIFTS_M`]):
+/// a better pose there replaces it (a descent can stop one period of a texture short of
+/// the truth), an about equal one makes the view ambiguous.
 fn descend_from(
     map: &SceneMap,
     query: &Query,
     starts: impl Iterator<Item = WorldToCamera>,
     support: &Support<'_>,
+    settle: Settle,
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
     let settled = |a: &Alignment| {
@@ -697,21 +745,30 @@ fn descend_from(
         // the solver's too, and a pose the image alone carries is still looked beside.
         a.passes() && a.near_solver && a.correlation >= options.settle_correlation
     };
+    // A pose that has not settled is trusted only once every check ran before the
+    // deadline.
+    let checked = |best: Alignment| Alignment { cut_short: query.out_of_time(), ..best };
     let mut aligned = Vec::new();
     for start in starts {
+        if query.out_of_time() {
+            break;
+        }
         let Some(mut alignment) = descend(map, query, start, options) else { continue };
         support.judge(&mut alignment, options);
         aligned.push(alignment);
         let best = answer(&aligned, options)?;
-        if best.rival.is_some() || settled(&best) {
+        if best.rival.is_some() || (settle == Settle::Now && settled(&best)) {
             return Some(best);
         }
     }
     let first = answer(&aligned, options)?;
     if !first.passes() {
-        return Some(first);
+        return Some(checked(first));
     }
     for [x, y] in RIVAL_SHIFTS_M {
+        if query.out_of_time() {
+            break;
+        }
         let shifted = WorldToCamera {
             rotation: first.pose.rotation,
             translation: first.pose.translation - Vector3::new(x, y, 0.0),
@@ -723,7 +780,7 @@ fn descend_from(
             break;
         }
     }
-    answer(&aligned, options)
+    answer(&aligned, options).map(checked)
 }
 
 /// A descent from the best turn of a rough search around `start` (the look beside a pose,
@@ -796,6 +853,7 @@ fn descend(
         required_points: options.min_points_far.max(options.min_points),
         near_solver: false,
         rival: None,
+        cut_short: false,
     })
 }
 
@@ -875,6 +933,7 @@ mod tests {
             required_points: 1000,
             near_solver: true,
             rival: None,
+            cut_short: false,
         }
     }
 

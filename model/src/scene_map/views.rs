@@ -72,13 +72,15 @@ impl ViewBank {
 
     /// Rough poses for `image` (intrinsics `k`): the `count` views that correlate best with
     /// it, each distinct from those before it, each then moved to where its rendered view
-    /// correlates best ([`climb`]); best first.
+    /// correlates best ([`climb`]); best first. Climbs stop where they are once
+    /// `out_of_time` says so.
     pub(crate) fn starts(
         &self,
         map: &SceneMap,
         image: &GrayImage,
         k: &Intrinsics,
         count: usize,
+        out_of_time: &(dyn Fn() -> bool + Sync),
     ) -> Vec<WorldToCamera> {
         let Some(query) = thumbnail(image, k) else { return Vec::new() };
         let mut scored: Vec<(f64, usize)> = self
@@ -105,7 +107,7 @@ impl ViewBank {
         }
         let stride = point_stride(map);
         let mut climbed: Vec<(f64, WorldToCamera)> =
-            chosen.par_iter().map(|pose| climb(map, &query, *pose, stride)).collect();
+            chosen.par_iter().map(|pose| climb(map, &query, *pose, stride, out_of_time)).collect();
         climbed.sort_by(|a, b| b.0.total_cmp(&a.0));
         climbed.into_iter().map(|(_, pose)| pose).collect()
     }
@@ -120,12 +122,13 @@ const CLIMB_MOVES: usize = 8;
 /// the moves along and turns about the camera's three axes, while one improves. Its basin
 /// is wider than the descent's on single points (a thumbnail pixel averages a surface), so
 /// a view from a keyframe's position some decimetres off becomes a start the descent can
-/// take.
+/// take. Stops where it is once `out_of_time` says so.
 fn climb(
     map: &SceneMap,
     query: &[f32],
     mut pose: WorldToCamera,
     stride: usize,
+    out_of_time: &(dyn Fn() -> bool + Sync),
 ) -> (f64, WorldToCamera) {
     let score = |pose: &WorldToCamera| {
         masked_correlation(&render(map, pose, stride), query).unwrap_or(-1.0)
@@ -134,6 +137,9 @@ fn climb(
     for (move_m, turn_deg) in CLIMB_STEPS {
         let turn = turn_deg.to_radians();
         for _ in 0..CLIMB_MOVES {
+            if out_of_time() {
+                return (best, pose);
+            }
             let neighbours = (0..12).map(|i| {
                 let sign = if i % 2 == 0 { 1.0 } else { -1.0 };
                 let mut step = nalgebra::Vector6::zeros();

@@ -1,5 +1,6 @@
 //! `ofvl eval`: localize every test frame of a scene and report the pose errors.
 
+use std::ops::ControlFlow;
 use std::path::PathBuf;
 
 use candle_core::DType;
@@ -45,6 +46,10 @@ pub struct EvalArgs {
     /// the service's, 48; 0: none, as before they existed).
     #[arg(long)]
     retrieved_views: Option<usize>,
+    /// Milliseconds per frame, from the decoded image, after which the search against the
+    /// map starts nothing new (as the service's `--localize-budget-ms`); default: none.
+    #[arg(long)]
+    time_budget_ms: Option<u64>,
     /// Ignore the scene's photometric map: report the solver's poses under its own checks.
     #[arg(long)]
     no_map: bool,
@@ -77,12 +82,14 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     if let Some(views) = args.retrieved_views {
         options.alignment.retrieved_views = views;
     }
+    options.time_budget_ms = args.time_budget_ms;
     let mut localized = 0;
     let model = SceneModel { net: &net, map: map.as_ref() };
     let evaluation = evaluate(&model, &frames, &options, &args.within, |_, result| {
         localized += usize::from(result.error.is_some());
         bar.inc(1);
         bar.set_message(format!("{localized} localized"));
+        ControlFlow::Continue(())
     })?;
     bar.finish_and_clear();
     dir.write_evaluation(&name, &evaluation)?;

@@ -30,6 +30,10 @@ pub struct LocalizeArgs {
     cx: Option<f64>,
     #[arg(long)]
     cy: Option<f64>,
+    /// Milliseconds per image after which the search against the map starts nothing new
+    /// (the answer is then `out_of_time` unless a pose was found and checked); default: none.
+    #[arg(long)]
+    time_budget_ms: Option<u64>,
     /// Images to localize.
     #[arg(required = true)]
     images: Vec<PathBuf>,
@@ -41,7 +45,8 @@ pub fn run(args: &LocalizeArgs) -> anyhow::Result<()> {
     let net = InferenceNet::new(&net, scene, DType::F32)?;
     let map = dir.scene_map(&args.scene)?;
     let model = SceneModel { net: &net, map: map.as_ref() };
-    let options = LocalizeOptions::default();
+    let options =
+        LocalizeOptions { time_budget_ms: args.time_budget_ms, ..LocalizeOptions::default() };
     for path in &args.images {
         let image = image::open(path)
             .with_context(|| format!("{}: not a readable JPEG or PNG image", path.display()))?

@@ -47,6 +47,13 @@ pub struct ServeArgs {
     /// Largest request body in MiB (uploads of scenes).
     #[arg(long, env = "OFVL_MAX_BODY_MB", default_value_t = 2048)]
     max_body_mb: usize,
+    /// Milliseconds per image after which a localization's search against the map starts
+    /// nothing new (`out_of_time`); a request's `budget_ms` may ask for less. The default
+    /// is above the slowest frame of the base rooms' evaluations (13.9 s on 2 cores): it
+    /// bounds a pathological search, not the usual one.
+    #[arg(long, env = "OFVL_LOCALIZE_BUDGET_MS", default_value_t = 20_000,
+          value_parser = clap::value_parser!(u64).range(1..))]
+    localize_budget_ms: u64,
     /// Memory for cached scene networks, in MiB of scene blobs.
     #[arg(long, env = "OFVL_CACHE_MB", default_value_t = 256)]
     cache_mb: usize,
@@ -79,7 +86,11 @@ async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
     let cores = std::thread::available_parallelism().map_or(2, |n| n.get());
     let state = Arc::new(AppState {
         access: AccessPolicy { token: args.token.clone(), guard_reads: args.guard_reads },
-        limits: Limits { max_body_bytes: args.max_body_mb << 20, ..Limits::default() },
+        limits: Limits {
+            max_body_bytes: args.max_body_mb << 20,
+            localize_budget_ms: args.localize_budget_ms,
+            ..Limits::default()
+        },
         metrics: Metrics::default(),
         models: ModelCache::new(registry.clone(), args.cache_mb << 20),
         intake: SceneIntake {
@@ -89,7 +100,7 @@ async fn serve(args: &ServeArgs) -> anyhow::Result<()> {
             max_minutes: Some(args.job_minutes),
             eval_frames: Some(args.eval_frames),
         },
-        localize_permits: tokio::sync::Semaphore::new(cores),
+        localize_permits: Arc::new(tokio::sync::Semaphore::new(cores)),
         registry: registry.clone(),
     });
     let (stop, stopped) = tokio::sync::watch::channel(false);

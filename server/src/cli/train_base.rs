@@ -1,5 +1,6 @@
 //! `ofvl train-base`: joint multi-scene training of a base model, resumable.
 
+use std::ops::ControlFlow;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -267,7 +268,7 @@ impl LearningCurve {
                 test,
                 &ofvl_model::localize::LocalizeOptions::default(),
                 &[],
-                |_, _| {},
+                |_, _| ControlFlow::Continue(()),
             )?;
             let five = evaluation.summary.within.first().map_or(0.0, |w| w.share);
             within += (five * test.len() as f64).round() as usize;

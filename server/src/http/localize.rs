@@ -6,12 +6,18 @@
 //! 7-Scenes camera scaled to the image width is assumed (f = 525 * width / 640, principal
 //! point at the centre). Batch: multipart with several `image` parts and an optional
 //! `intrinsics` part holding one object for all or an array with one per image.
+//!
+//! Either form takes an optional query `budget_ms`: the milliseconds per image after which
+//! the search against the scene's map starts nothing new (the answer is then `out_of_time`
+//! unless a pose was found and checked). The server's `--localize-budget-ms` is the default
+//! and the most a request may ask for.
 
 use std::io::Cursor;
 use std::sync::Arc;
 use std::time::Instant;
 
 use axum::Json;
+use axum::extract::rejection::QueryRejection;
 use axum::extract::{Path, Query, Request, State};
 use bytes::Bytes;
 use image::{ImageFormat, ImageReader, RgbImage};
@@ -27,11 +33,29 @@ use crate::models::LoadedScene;
 const MAX_IMAGE_SIDE: u32 = 8192;
 
 #[derive(Debug, Default, Deserialize)]
-pub struct IntrinsicsQuery {
+pub struct LocalizeQuery {
     fx: Option<f64>,
     fy: Option<f64>,
     cx: Option<f64>,
     cy: Option<f64>,
+    budget_ms: Option<u64>,
+}
+
+impl LocalizeQuery {
+    /// The query string, or a JSON 400 naming what is wrong with it.
+    fn parse(query: Result<Query<LocalizeQuery>, QueryRejection>) -> Result<Self, ApiError> {
+        query.map(|Query(query)| query).map_err(|e| ApiError::BadRequest(e.body_text()))
+    }
+
+    /// The search's time budget: the request's, at most the server's.
+    fn budget_ms(&self, state: &AppState) -> Result<u64, ApiError> {
+        let most = state.limits.localize_budget_ms;
+        match self.budget_ms {
+            Some(0) => Err(ApiError::BadRequest("budget_ms must be at least 1".into())),
+            Some(asked) => Ok(asked.min(most)),
+            None => Ok(most),
+        }
+    }
 }
 
 #[derive(Serialize)]
@@ -70,9 +94,11 @@ struct Query1 {
 pub async fn localize_one(
     State(state): State<Arc<AppState>>,
     Path(id): Path<String>,
-    Query(query): Query<IntrinsicsQuery>,
+    query: Result<Query<LocalizeQuery>, QueryRejection>,
     request: Request,
 ) -> Result<Json<LocalizeResponse>, ApiError> {
+    let query = LocalizeQuery::parse(query)?;
+    let budget_ms = query.budget_ms(&state)?;
     let scene = resolve_scene(&state, &id).await?;
     let content_type = content_type(&request);
     let query1 = if content_type.starts_with("multipart/form-data") {
@@ -90,14 +116,17 @@ pub async fn localize_one(
         decode(body::raw(request, &state).await?, Some(format), query.intrinsics()?)?
     };
     let loaded = state.models.scene(&scene).await?;
-    Ok(Json(run(&state, loaded, query1).await?))
+    Ok(Json(run(&state, loaded, query1, budget_ms).await?))
 }
 
 pub async fn localize_batch(
     State(state): State<Arc<AppState>>,
     Path(id): Path<String>,
+    query: Result<Query<LocalizeQuery>, QueryRejection>,
     request: Request,
 ) -> Result<Json<BatchResponse>, ApiError> {
+    let query = LocalizeQuery::parse(query)?;
+    let budget_ms = query.budget_ms(&state)?;
     let scene = resolve_scene(&state, &id).await?;
     if !content_type(&request).starts_with("multipart/form-data") {
         return Err(ApiError::UnsupportedMediaType(content_type(&request)));
@@ -111,36 +140,41 @@ pub async fn localize_batch(
     for (index, bytes) in parts.images.iter().enumerate() {
         let query = decode(bytes.clone(), None, parts.intrinsics_for(index)?)
             .map_err(|e| ApiError::BadRequest(format!("image {index}: {e}")))?;
-        results.push(run(&state, loaded.clone(), query).await?);
+        results.push(run(&state, loaded.clone(), query, budget_ms).await?);
     }
     Ok(Json(BatchResponse { results }))
 }
 
 /// Runs the network and the solver on the blocking pool, bounded by the localize permits so
-/// queries cannot pile up more compute than the machine has.
+/// queries cannot pile up more compute than the machine has; the search against the map
+/// stops after `budget_ms`.
 async fn run(
     state: &AppState,
     loaded: Arc<LoadedScene>,
     query: Query1,
+    budget_ms: u64,
 ) -> Result<LocalizeResponse, ApiError> {
     let queued = Instant::now();
-    let _permit = state
+    let permit = state
         .localize_permits
-        .acquire()
+        .clone()
+        .acquire_owned()
         .await
         .map_err(|_| ApiError::Unavailable("shutting down".into()))?;
     let queue_ms = queued.elapsed().as_secs_f64() * 1e3;
-    let options = LocalizeOptions::default();
+    let options = LocalizeOptions { time_budget_ms: Some(budget_ms), ..LocalizeOptions::default() };
     let net = loaded.clone();
     let (image, intrinsics) = (query.image, query.intrinsics);
-    let localization =
-        tokio::task::spawn_blocking(move || localize(net.model(), &image, &intrinsics, &options))
-            .await
-            .map_err(|e| ApiError::Internal(format!("localization panicked: {e}")))?
-            .map_err(|e| match e {
-                ofvl_model::Error::InvalidInput(message) => ApiError::Unprocessable(message),
-                other => ApiError::Internal(other.to_string()),
-            })?;
+    let localization = tokio::task::spawn_blocking(move || {
+        let _permit = permit;
+        localize(net.model(), &image, &intrinsics, &options)
+    })
+    .await
+    .map_err(|e| ApiError::Internal(format!("localization panicked: {e}")))?
+    .map_err(|e| match e {
+        ofvl_model::Error::InvalidInput(message) => ApiError::Unprocessable(message),
+        other => ApiError::Internal(other.to_string()),
+    })?;
     let Timings { network, solver, alignment, total } = localization.timings_ms;
     Ok(LocalizeResponse {
         scene_id: loaded.scene_id.clone(),
@@ -159,7 +193,7 @@ async fn run(
     })
 }
 
-impl IntrinsicsQuery {
+impl LocalizeQuery {
     /// `None` when no value is given; fy defaults to fx, the principal point to the centre.
     fn intrinsics(&self) -> Result<Option<PartialIntrinsics>, ApiError> {
         if self.fx.is_none() && self.fy.is_none() && self.cx.is_none() && self.cy.is_none() {

@@ -42,11 +42,18 @@ pub struct AccessPolicy {
 pub struct Limits {
     pub max_body_bytes: usize,
     pub request_timeout: Duration,
+    /// The most time per image a localization's search against the map may take, and the
+    /// budget of a request that names none.
+    pub localize_budget_ms: u64,
 }
 
 impl Default for Limits {
     fn default() -> Self {
-        Limits { max_body_bytes: 512 << 20, request_timeout: Duration::from_secs(120) }
+        Limits {
+            max_body_bytes: 512 << 20,
+            request_timeout: Duration::from_secs(120),
+            localize_budget_ms: 20_000,
+        }
     }
 }
 
@@ -58,8 +65,10 @@ pub struct AppState {
     pub registry: ofvl_registry::Registry,
     pub models: crate::models::ModelCache,
     pub intake: SceneIntake,
-    /// Bounds the localizations computing at once to the cores there are.
-    pub localize_permits: tokio::sync::Semaphore,
+    /// Bounds the localizations computing at once to the cores there are. A permit is held
+    /// by the computation itself, so a request that times out or whose client goes away
+    /// frees it only once its localization has stopped.
+    pub localize_permits: Arc<tokio::sync::Semaphore>,
 }
 
 pub fn router(state: Arc<AppState>) -> Router {
