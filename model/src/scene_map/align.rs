@@ -271,9 +271,10 @@ struct Sums {
     cost: f64,
     hessian: Mat8,
     gradient: Vec8,
-    /// Brightness pairs (image, map) for the correlation and the brightness fit.
+    /// Brightness pairs (image, map) for the correlation and the brightness fit; only
+    /// when the sums are not for a descent's step (no Huber threshold).
     pairs: Vec<(f64, f64)>,
-    /// The visible points: index and pixel.
+    /// The visible points: index and pixel; as the pairs.
     visible: Vec<(usize, f32, f32)>,
 }
 
@@ -386,9 +387,13 @@ fn accumulate(
     let observed = f64::from(level.image.bilinear(uf, vf));
     let expected = f64::from(map.intensity_at(index, level.depth)) / 255.0;
     sums.points += 1;
-    sums.pairs.push((observed, expected));
-    sums.visible.push((index, uf, vf));
-    let Some(huber) = huber else { return };
+    // The pairs and the visible points are for judging a pose, the normal equations for
+    // moving it: one or the other.
+    let Some(huber) = huber else {
+        sums.pairs.push((observed, expected));
+        sums.visible.push((index, uf, vf));
+        return;
+    };
     let r = observed - (gain * expected + offset);
     let (dx, dy) = (f64::from(level.gx.bilinear(uf, vf)), f64::from(level.gy.bilinear(uf, vf)));
     // d(image)/d(camera point), then the left perturbation [translation, rotation]:
@@ -689,8 +694,8 @@ fn ranked_finer(
     };
     let level = &query.levels[finer];
     let scored = poses.take_while(|_| !query.out_of_time()).filter_map(|pose| {
-        let (_, sums) = descend_level(map, level, pose, min_points(options, finer), 1, options)?;
-        Some((correlation(&sums.pairs), pose))
+        let (score, _) = descend_scored(map, level, pose, min_points(options, finer), 1, options)?;
+        Some((score, pose))
     });
     best_first(scored, keep).collect()
 }
@@ -840,7 +845,7 @@ fn descend(
 ) -> Option<Alignment> {
     let levels = &query.levels;
     for (depth, level) in levels.iter().enumerate().rev() {
-        pose = descend_level(map, level, pose, min_points(options, depth), 1, options)?.0;
+        pose = descend_level(map, level, pose, min_points(options, depth), 1, options)?;
     }
     let finest = evaluate(map, &levels[0], &pose, (1.0, 0.0), None, 1);
     (finest.points >= options.min_points).then(|| Alignment {
@@ -866,13 +871,27 @@ fn refine_coarsest(
     min_points: usize,
     options: &AlignmentOptions,
 ) -> Option<(f64, WorldToCamera)> {
-    let (pose, sums) = descend_level(map, level, turn, min_points, 4, options)?;
-    Some((correlation(&sums.pairs), pose))
+    descend_scored(map, level, turn, min_points, 4, options)
+}
+
+/// [`descend_level`], then the brightness correlation of the map with the image where it
+/// ended (every `stride`-th point), with the pose reached.
+fn descend_scored(
+    map: &SceneMap,
+    level: &Level,
+    pose: WorldToCamera,
+    min_points: usize,
+    stride: usize,
+    options: &AlignmentOptions,
+) -> Option<(f64, WorldToCamera)> {
+    let pose = descend_level(map, level, pose, min_points, stride, options)?;
+    let judged = evaluate(map, level, &pose, (1.0, 0.0), None, stride);
+    Some((correlation(&judged.pairs), pose))
 }
 
 /// Levenberg-Marquardt on one pyramid level from `pose`, over every `stride`-th map point,
-/// with a brightness gain and offset fitted first; the pose reached and the sums there.
-/// `None` when fewer than `min_points` are visible at the start.
+/// with a brightness gain and offset fitted first; the pose reached. `None` when fewer than
+/// `min_points` are visible at the start.
 fn descend_level(
     map: &SceneMap,
     level: &Level,
@@ -880,7 +899,7 @@ fn descend_level(
     min_points: usize,
     stride: usize,
     options: &AlignmentOptions,
-) -> Option<(WorldToCamera, Sums)> {
+) -> Option<WorldToCamera> {
     let enough = |sums: &Sums| sums.points * stride >= min_points;
     let probe = evaluate(map, level, &pose, (1.0, 0.0), None, stride);
     if !enough(&probe) {
@@ -917,7 +936,7 @@ fn descend_level(
             }
         }
     }
-    Some((pose, current))
+    Some(pose)
 }
 
 #[cfg(test)]
