@@ -19,7 +19,7 @@ use crate::net::finetune::{
     BufferConfig, FinetuneConfig, FinetuneEvent, FinetuneReport, add_scene,
 };
 use crate::net::{MultiSceneNet, SampleSource, SceneInit};
-use crate::scene_map::{MapOptions, SceneMap};
+use crate::scene_map::{Calibrated, MapOptions, SceneMap};
 
 /// The most augmented views of one training frame in a feature buffer.
 const MAX_VIEWS_PER_FRAME: usize = 8;
@@ -93,7 +93,8 @@ impl Default for NewSceneOptions {
 
 /// Adds scene `name` to `net`, trained on the training split of `dataset`, then samples its
 /// map from all training frames. The callback may stop training early (cancellation), and
-/// skip the map when it stops at [`FinetuneEvent::Mapping`].
+/// skip the map when it stops at [`FinetuneEvent::Mapping`] or
+/// [`FinetuneEvent::Calibrating`].
 pub fn learn_scene(
     net: &mut MultiSceneNet,
     name: &str,
@@ -163,7 +164,10 @@ pub fn learn_scene(
     let mapping = FinetuneEvent::Mapping { frames: all_frames.len() };
     let map = match &options.map {
         Some(map_options) if on_progress(mapping).is_continue() => {
-            Some(SceneMap::build(&all_frames, map_options)?)
+            let calibrating = |Calibrated { done, frames }| {
+                on_progress(FinetuneEvent::Calibrating { done, frames })
+            };
+            SceneMap::build_until(&all_frames, map_options, calibrating)?.continue_value()
         }
         _ => None,
     };
@@ -211,19 +215,23 @@ mod tests {
             }),
             ..NewSceneOptions::default()
         };
-        let mut mapping = Vec::new();
+        let (mut mapping, mut calibrated) = (Vec::new(), Vec::new());
         let learned =
             learn_scene(&mut net, "room", SceneInit::FromScene(0), &scene, &options, |event| {
-                if let FinetuneEvent::Mapping { frames } = event {
-                    mapping.push(frames);
+                match event {
+                    FinetuneEvent::Mapping { frames } => mapping.push(frames),
+                    FinetuneEvent::Calibrating { done, frames } => calibrated.push((done, frames)),
+                    _ => {}
                 }
                 ControlFlow::Continue(())
             })
             .unwrap();
         let report = learned.report;
         assert!(learned.map.is_some_and(|m| !m.is_empty()), "the default samples a map");
-        // The map's phase is announced once, with every training frame (2 sequences of 12).
+        // The map's phase is announced once, with every training frame (2 sequences of 12),
+        // then each frame of its calibration (the 12 frames the map does not sample).
         assert_eq!(mapping, [24]);
+        assert_eq!(calibrated, (1..=12).map(|done| (done, 12)).collect::<Vec<_>>());
         assert_eq!(net.scenes(), ["base", "room"]);
         assert_eq!(report.steps, 30);
         assert!(report.best_heldout_error.is_some_and(f32::is_finite));
@@ -242,17 +250,28 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         assert!((0..20).filter(|_| novel.random(&mut rng).is_some()).count() >= 5);
 
-        // A caller that stops while the map is due gets the scene without one.
+        // A caller that stops while the map is due, or while it is calibrated, gets the
+        // scene without one.
         let stopped = NewSceneOptions { max_steps: 2, ..options.clone() };
-        let learned =
-            learn_scene(&mut net, "stopped", SceneInit::FromScene(0), &scene, &stopped, |event| {
-                match event {
-                    FinetuneEvent::Mapping { .. } => ControlFlow::Break(()),
-                    _ => ControlFlow::Continue(()),
-                }
-            })
-            .unwrap();
-        assert!(learned.map.is_none());
+        for (name, stop_at_calibration) in [("stopped", false), ("stopped-later", true)] {
+            let mut calibrated = 0;
+            let learned =
+                learn_scene(&mut net, name, SceneInit::FromScene(0), &scene, &stopped, |event| {
+                    match event {
+                        FinetuneEvent::Mapping { .. } if !stop_at_calibration => {
+                            ControlFlow::Break(())
+                        }
+                        FinetuneEvent::Calibrating { .. } => {
+                            calibrated += 1;
+                            ControlFlow::Break(())
+                        }
+                        _ => ControlFlow::Continue(()),
+                    }
+                })
+                .unwrap();
+            assert!(learned.map.is_none());
+            assert_eq!(calibrated, usize::from(stop_at_calibration), "stops at once");
+        }
 
         let wrong = NewSceneOptions { novel_view_share: 1.5, ..options };
         let refused =

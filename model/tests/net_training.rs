@@ -362,7 +362,9 @@ fn buffered_features_train_the_head_alone() {
                 assert_eq!(at.steps, checkpoints + 1);
                 checkpoints += 1;
             }
-            FinetuneEvent::Mapping { .. } => panic!("add_scene samples no map"),
+            FinetuneEvent::Mapping { .. } | FinetuneEvent::Calibrating { .. } => {
+                panic!("add_scene samples no map")
+            }
         }
         ControlFlow::Continue(())
     });

@@ -449,6 +449,14 @@ impl Run<'_> {
                         }));
                         return self.flow();
                     }
+                    FinetuneEvent::Calibrating { done, frames } => {
+                        if let Some(progress) = lock(&self.link.progress).as_mut() {
+                            progress["calibrated"] = json!(done);
+                            progress["calibration_frames"] = json!(frames);
+                            progress["elapsed_s"] = json!(elapsed);
+                        }
+                        return self.flow();
+                    }
                     FinetuneEvent::Step(p) => p,
                 };
                 heldout_error = p.heldout_error.or(heldout_error);

@@ -111,6 +111,9 @@ pub enum FinetuneEvent<'a> {
     /// `frames` training frames (tens of seconds: most of it the calibration's descents);
     /// `Break` skips the map, for a caller that is stopping.
     Mapping { frames: usize },
+    /// The map's calibration of the far threshold has measured `done` of its `frames`
+    /// frames (one to a few seconds each); `Break` stops the map there.
+    Calibrating { done: usize, frames: usize },
 }
 
 /// How far an interrupted fine-tune had come: with a checkpoint of the scene's tensors, what

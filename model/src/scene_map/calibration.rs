@@ -10,6 +10,8 @@
 //! away from the truth, and from the nearest keyframes some way off, and the highest
 //! correlation of those that land elsewhere ([`AlignmentOptions::for_map`] adds a margin).
 
+use std::ops::ControlFlow;
+
 use nalgebra::{Vector3, Vector6};
 use rayon::prelude::*;
 
@@ -45,21 +47,25 @@ const KEYFRAME_MIN_M: f64 = 0.75;
 
 /// The highest correlation of a wrong pose over `frames` ([`wrong_pose_correlation`] of
 /// each): -1 when every descent came back to the truth, `None` when none saw enough of the
-/// map to say.
+/// map to say. One frame at a time (its descents in parallel), `on_frame` told how many are
+/// done after each; `Break` when it stops the calibration.
 pub(super) fn calibrate(
     map: &SceneMap,
     frames: &[&Frame],
     options: &AlignmentOptions,
-) -> Result<Option<f32>, Error> {
-    let per_frame = frames
-        .par_iter()
-        .map(|frame| {
-            let image = GrayImage::from_rgb(&frame.load_color()?);
-            let truth = WorldToCamera::from_camera_to_world(&frame.pose);
-            Ok(wrong_pose_correlation(map, &image, &frame.intrinsics, &truth, options))
-        })
-        .collect::<Result<Vec<Option<f64>>, Error>>()?;
-    Ok(per_frame.into_iter().flatten().reduce(f64::max).map(|c| c as f32))
+    mut on_frame: impl FnMut(usize) -> ControlFlow<()>,
+) -> Result<ControlFlow<(), Option<f32>>, Error> {
+    let mut highest: Option<f64> = None;
+    for (index, frame) in frames.iter().enumerate() {
+        let image = GrayImage::from_rgb(&frame.load_color()?);
+        let truth = WorldToCamera::from_camera_to_world(&frame.pose);
+        let wrong = wrong_pose_correlation(map, &image, &frame.intrinsics, &truth, options);
+        highest = highest.into_iter().chain(wrong).reduce(f64::max);
+        if on_frame(index + 1).is_break() {
+            return Ok(ControlFlow::Break(()));
+        }
+    }
+    Ok(ControlFlow::Continue(highest.map(|c| c as f32)))
 }
 
 /// The highest correlation that a pose away from `truth` (farther than

@@ -19,6 +19,7 @@ mod gray;
 mod views;
 
 use std::collections::{BTreeMap, HashMap};
+use std::ops::ControlFlow;
 use std::path::Path;
 use std::sync::OnceLock;
 
@@ -43,6 +44,13 @@ const INTENSITY_COARSE: &str = "map.intensity_coarse";
 const FOCAL: &str = "map.focal_px";
 const KEYFRAMES: &str = "map.keyframes";
 const WRONG_POSE_CORRELATION: &str = "map.wrong_pose_correlation";
+
+/// How far a map's calibration of the far threshold is: `done` of its `frames` measured.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Calibrated {
+    pub done: usize,
+    pub frames: usize,
+}
 
 /// How a map is sampled from a scene's training frames.
 #[derive(Debug, Clone, PartialEq)]
@@ -166,6 +174,20 @@ struct Sample {
 impl SceneMap {
     /// Samples the map from `frames` (with depth).
     pub fn build(frames: &[Frame], options: &MapOptions) -> Result<SceneMap, Error> {
+        match SceneMap::build_until(frames, options, |_| ControlFlow::Continue(()))? {
+            ControlFlow::Continue(map) => Ok(map),
+            ControlFlow::Break(()) => Err(Error::InvalidInput("the map was stopped".into())),
+        }
+    }
+
+    /// [`SceneMap::build`], telling `on_calibrated` how many of the calibration's frames
+    /// are done after each (most of the time goes there, "The verdict" in
+    /// docs/scene-map.md); `Break` when it stops the map.
+    pub fn build_until(
+        frames: &[Frame],
+        options: &MapOptions,
+        mut on_calibrated: impl FnMut(Calibrated) -> ControlFlow<()>,
+    ) -> Result<ControlFlow<(), SceneMap>, Error> {
         if options.frame_step == 0 || options.voxel_m <= 0.0 || options.max_points == 0 {
             return Err(Error::InvalidInput(format!("bad map options {options:?}")));
         }
@@ -214,9 +236,14 @@ impl SceneMap {
         if !calibration.is_empty() {
             // The service's options: the verdict that the threshold is for.
             let options = AlignmentOptions::default();
-            map.wrong_pose_correlation = calibration::calibrate(&map, &calibration, &options)?;
+            let frames = calibration.len();
+            let progress = |done| on_calibrated(Calibrated { done, frames });
+            match calibration::calibrate(&map, &calibration, &options, progress)? {
+                ControlFlow::Continue(wrong) => map.wrong_pose_correlation = wrong,
+                ControlFlow::Break(()) => return Ok(ControlFlow::Break(())),
+            }
         }
-        Ok(map)
+        Ok(ControlFlow::Continue(map))
     }
 
     pub fn len(&self) -> usize {

@@ -140,6 +140,10 @@ pub fn run(args: &AddSceneArgs) -> anyhow::Result<()> {
                 bar.set_message(format!("sampling the map from {frames} training frames"));
                 return ControlFlow::Continue(());
             }
+            FinetuneEvent::Calibrating { done, frames } => {
+                bar.set_message(format!("calibrating the map's verdict: {done}/{frames} frames"));
+                return ControlFlow::Continue(());
+            }
         };
         bar.set_position(progress.step as u64);
         if let Some(e) = progress.heldout_error {
