@@ -312,12 +312,8 @@ pub fn check_with_map(
     estimate.pose = None;
     // The far threshold of this room, where its map measured one.
     let alignment = options.alignment.for_map(map);
-    let query = Query::new(map, &GrayImage::from_rgb(rgb), intrinsics, &alignment).map(|query| {
-        match deadline {
-            Some(deadline) => query.with_deadline(deadline),
-            None => query,
-        }
-    });
+    let query = Query::new(map, &GrayImage::from_rgb(rgb), intrinsics, &alignment)
+        .map(|query| query.with_deadline(deadline));
     let out_of_time = || query.as_ref().is_some_and(Query::out_of_time);
     let from_solver = candidate
         .zip(query.as_ref())

@@ -246,12 +246,13 @@ impl Query {
         Some(Query { levels, detail, deadline: None })
     }
 
-    /// This query with a time limit: once `deadline` passes, [`align`] and [`relocalize`]
-    /// start no more descents or searches and return the best pose so far, trusted only if
-    /// it had settled ([`Alignment::cut_short`]). The work under way finishes first, so
-    /// the answer comes at most one descent or one stage of the search late.
-    pub fn with_deadline(self, deadline: Instant) -> Query {
-        Query { deadline: Some(deadline), ..self }
+    /// This query with a time limit, if `deadline` is one: once it passes, [`align`] and
+    /// [`relocalize`] start no more descents or searches and return the best pose so far,
+    /// trusted only if it had settled ([`Alignment::cut_short`]). The work under way
+    /// finishes first, so the answer comes at most one descent or one stage of the search
+    /// late.
+    pub fn with_deadline(self, deadline: Option<Instant>) -> Query {
+        Query { deadline, ..self }
     }
 
     /// Whether the deadline, if any, has passed.
