@@ -627,12 +627,13 @@ pub fn relocalize(
     // Best first; the sort is stable, so ties keep the order of the starts.
     turns.sort_by(|a, b| b.0.total_cmp(&a.0));
     turns.truncate(options.starts.max(1) * PRE_RANKED_PER_START);
+    // Each turn refined on the coarsest level (every 4th map point) and scored there.
     let refine_all = |turns: Vec<(f64, WorldToCamera)>, keep: usize| {
         best_first(
             turns
                 .into_iter()
                 .take_while(|_| !query.out_of_time())
-                .filter_map(|(_, turn)| refine_coarsest(map, level, turn, min_points, options)),
+                .filter_map(|(_, turn)| descend_scored(map, level, turn, min_points, 4, options)),
             keep,
         )
     };
@@ -863,20 +864,9 @@ fn descend(
     })
 }
 
-/// A turn from [`relocalize`]'s search refined on the coarsest level (every 4th map point)
-/// and scored by the brightness correlation there, for ranking the starts of full descents.
-fn refine_coarsest(
-    map: &SceneMap,
-    level: &Level,
-    turn: WorldToCamera,
-    min_points: usize,
-    options: &AlignmentOptions,
-) -> Option<(f64, WorldToCamera)> {
-    descend_scored(map, level, turn, min_points, 4, options)
-}
-
 /// [`descend_level`], then the brightness correlation of the map with the image where it
-/// ended (every `stride`-th point), with the pose reached.
+/// ended (every `stride`-th point), with the pose reached: how [`relocalize`] ranks the
+/// starts of full descents.
 fn descend_scored(
     map: &SceneMap,
     level: &Level,
