@@ -166,6 +166,45 @@ fn export_then_load_is_bit_identical() {
     }
 }
 
+/// A network loaded from its blobs trains on from where it stood: the same predictions,
+/// the layer versions a blob leaves out start as the shared weights the scene used, and
+/// training continues at the given step of the schedule.
+#[test]
+fn training_goes_on_from_blobs_without_a_checkpoint() {
+    let (net, mut views) = trained(Sharing::ScoredConvSceneBn, 8);
+    let loaded = roundtrip(&net);
+    let config = TrainConfig { steps: 12, batch_size: 2, warmup: 5, ..TrainConfig::default() };
+    let mut trainer = JointTrainer::warm_start(&loaded, config.clone(), 8).unwrap();
+    assert_eq!(trainer.steps_done(), 8);
+    let x = Batch::stack(&views[0].0).unwrap().image;
+    for scene in 0..2 {
+        let a = loaded.forward(&x, scene, false).unwrap();
+        let b = trainer.net.forward(&x, scene, false).unwrap();
+        assert_eq!(to_vec(&a.coords), to_vec(&b.coords));
+    }
+    let mut filled = 0;
+    for (key, p) in trainer.net.store.iter() {
+        let value = to_vec(p.var.as_tensor());
+        match loaded.store.get(key) {
+            Some(from) => assert_eq!(value, to_vec(from.var.as_tensor()), "{key}"),
+            // A shared weight that no scene used is not exported; the predictions above
+            // show it unused still.
+            None if key.scene.is_none() => {}
+            None => {
+                let shared = loaded.store.get(&Key::shared(&key.name)).expect("the shared w");
+                assert_eq!(value, to_vec(shared.var.as_tensor()), "{key}");
+                filled += 1;
+            }
+        }
+    }
+    assert!(filled > 0, "no layer version was left out of the blobs");
+    let mut sources: Vec<&mut dyn ofvl_model::net::SampleSource> =
+        views.iter_mut().map(|v| v as _).collect();
+    let stats = trainer.step(&mut sources).unwrap();
+    assert_eq!(stats.lr, config.schedule().lr(8));
+    assert_eq!(trainer.steps_done(), 9);
+}
+
 /// Scene blobs stored as f16 are half the size and move predictions by millimetres.
 #[test]
 fn fp16_scene_blobs_hold_accuracy() {

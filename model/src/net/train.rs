@@ -191,6 +191,41 @@ impl JointTrainer {
         }
     }
 
+    /// Continues training a network loaded from its blobs, which keep no optimizer state (a
+    /// model folder without its checkpoint), at `step` of `config`'s schedule. The optimizer
+    /// moments and the gradient-norm history start afresh. A scene's version of a scored
+    /// layer that its blob does not hold (the scene used the shared weights there) starts as
+    /// a copy of the shared weights, as in a new network; a shared weight no scene used
+    /// (not exported) starts from the initialisation.
+    pub fn warm_start(
+        loaded: &MultiSceneNet,
+        config: TrainConfig,
+        step: usize,
+    ) -> Result<Self, Error> {
+        let names: Vec<&str> = loaded.scenes().iter().map(String::as_str).collect();
+        let net = MultiSceneNet::new(
+            loaded.config().clone(),
+            &names,
+            config.seed,
+            loaded.store.device(),
+        )?;
+        for (key, p) in net.store.iter() {
+            let from = match loaded.store.get(key) {
+                Some(found) => Some(found),
+                None if key.scene.is_some() && p.role == Role::Scene => {
+                    loaded.store.get(&Key::shared(&key.name))
+                }
+                None => None,
+            };
+            if let Some(from) = from {
+                p.var.set(from.var.as_tensor())?;
+            }
+        }
+        let mut trainer = JointTrainer::new(net, config);
+        trainer.step = step;
+        Ok(trainer)
+    }
+
     /// Steps done so far.
     pub fn steps_done(&self) -> usize {
         self.step

@@ -1,7 +1,7 @@
 //! `ofvl train-base`: joint multi-scene training of a base model, resumable.
 
 use std::ops::ControlFlow;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
@@ -71,6 +71,12 @@ pub struct TrainBaseArgs {
     /// Start afresh even if OUT holds a checkpoint.
     #[arg(long)]
     restart: bool,
+    /// Continue from this model folder's blobs, for a model that ships without its
+    /// checkpoint (models/base): training goes on at the step its manifest records, to
+    /// --steps in all, with fresh optimizer moments; the folder's learning curve is carried
+    /// on in OUT. The architecture is the folder's (--preset, --sharing, --no-tsam unused).
+    #[arg(long, value_name = "DIR")]
+    init: Option<PathBuf>,
     /// Stop this run after this many minutes of training, with a checkpoint (a later run
     /// resumes from it): for training in the background across several runs.
     #[arg(long)]
@@ -88,7 +94,14 @@ pub fn run(args: &TrainBaseArgs) -> anyhow::Result<()> {
     let scenes = super::scene_folders(&args.scenes)?;
     let names: Vec<String> = scenes.iter().map(|(name, _)| name.clone()).collect();
 
-    let mut trainer = if dir.checkpoint_path().exists() && !args.restart {
+    let resume = dir.checkpoint_path().exists() && !args.restart;
+    if resume && args.init.is_some() {
+        bail!(
+            "{} holds a checkpoint: rerun without --init to resume it, or add --restart",
+            dir.checkpoint_path().display()
+        );
+    }
+    let mut trainer = if resume {
         let trainer = JointTrainer::load_checkpoint(&dir.checkpoint_path(), &device)
             .with_context(|| format!("resuming from {}", dir.checkpoint_path().display()))?;
         if trainer.net.scenes() != names.as_slice() {
@@ -101,6 +114,8 @@ pub fn run(args: &TrainBaseArgs) -> anyhow::Result<()> {
         }
         eprintln!("resuming at step {}", trainer.steps_done());
         trainer
+    } else if let Some(init) = &args.init {
+        warm_start(args, init, &dir, &names, &device)?
     } else {
         let config = net_config(args)?;
         let name_refs: Vec<&str> = names.iter().map(String::as_str).collect();
@@ -118,7 +133,7 @@ pub fn run(args: &TrainBaseArgs) -> anyhow::Result<()> {
             FrameSource::new(dataset.frames, size, augmentation, &device)
         })
         .collect::<Result<Vec<_>, _>>()?;
-    if trainer.steps_done() == 0 {
+    if !resume && args.init.is_none() {
         let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
         for (index, source) in sources.iter_mut().enumerate() {
             let centre = mean_coordinate(source, 16, &mut rng)?;
@@ -199,6 +214,39 @@ pub fn run(args: &TrainBaseArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A trainer that goes on from the blobs of the model folder `from` (see `--init`).
+fn warm_start(
+    args: &TrainBaseArgs,
+    from: &Path,
+    out: &ModelDir,
+    names: &[String],
+    device: &Device,
+) -> anyhow::Result<JointTrainer> {
+    let source = ModelDir::new(from);
+    let (loaded, manifest) =
+        source.load(device).with_context(|| format!("loading {}", from.display()))?;
+    if loaded.scenes() != names {
+        bail!("{} holds scenes {:?}, not {:?}", from.display(), loaded.scenes(), names);
+    }
+    if manifest.steps >= args.steps {
+        bail!(
+            "{} was trained for {} steps already; --steps is the total and must be more",
+            from.display(),
+            manifest.steps
+        );
+    }
+    let curve = source.root.join(LearningCurve::FILE);
+    let carried = out.root.join(LearningCurve::FILE);
+    if curve.exists() && !carried.exists() {
+        std::fs::create_dir_all(&out.root)
+            .with_context(|| format!("creating {}", out.root.display()))?;
+        std::fs::copy(&curve, &carried)
+            .with_context(|| format!("copying {} to {}", curve.display(), carried.display()))?;
+    }
+    eprintln!("starting from {} at step {}", from.display(), manifest.steps);
+    Ok(JointTrainer::warm_start(&loaded, train_config(args), manifest.steps)?)
+}
+
 fn net_config(args: &TrainBaseArgs) -> anyhow::Result<NetConfig> {
     let mut config = NetConfig::preset(&args.preset)?;
     config.sharing = match args.sharing.as_str() {
@@ -234,8 +282,10 @@ struct LearningCurve {
 }
 
 impl LearningCurve {
+    const FILE: &str = "learning-curve.csv";
+
     fn open(dir: &ModelDir, scenes: &[(String, PathBuf)], frames: usize) -> anyhow::Result<Self> {
-        let path = dir.root.join("learning-curve.csv");
+        let path = dir.root.join(Self::FILE);
         let earlier_seconds = std::fs::read_to_string(&path)
             .ok()
             .and_then(|text| text.lines().last()?.split(',').nth(1)?.parse().ok())
