@@ -20,7 +20,9 @@ use crate::pose::{
     CameraPose, Correspondences, HypothesisOptions, NotLocalizedReason, PoseEstimate,
     RansacOptions, Verdict, WorldToCamera, ranked_hypotheses, solve_pose,
 };
-use crate::scene_map::{AlignmentOptions, GrayImage, Query, SceneMap, Support, align, relocalize};
+use crate::scene_map::{
+    AlignmentOptions, GrayImage, Query, SceneMap, Support, align, matched_pose, relocalize,
+};
 
 /// How a frame is localized from the network's output. The RANSAC defaults suit a dense grid
 /// of network predictions: a higher inlier ratio than for generic correspondence sets, and a
@@ -312,8 +314,9 @@ pub fn check_with_map(
     estimate.pose = None;
     // The far threshold of this room, where its map measured one.
     let alignment = options.alignment.for_map(map);
-    let query = Query::new(map, &GrayImage::from_rgb(rgb), intrinsics, &alignment)
-        .map(|query| query.with_deadline(deadline));
+    let gray = GrayImage::from_rgb(rgb);
+    let query =
+        Query::new(map, &gray, intrinsics, &alignment).map(|query| query.with_deadline(deadline));
     let out_of_time = || query.as_ref().is_some_and(Query::out_of_time);
     let from_solver = candidate
         .zip(query.as_ref())
@@ -332,7 +335,12 @@ pub fn check_with_map(
                         &prediction.intrinsics,
                         &options.hypotheses,
                     )?;
-                    let support = Support { solver: candidate.as_ref(), hypotheses: &hypotheses };
+                    let matched = matched_pose(map, &gray, intrinsics);
+                    let support = Support {
+                        solver: candidate.as_ref(),
+                        hypotheses: &hypotheses,
+                        matched: matched.as_ref(),
+                    };
                     relocalize(map, query, &support, &alignment)
                 }
                 None => None,

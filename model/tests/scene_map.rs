@@ -18,7 +18,7 @@ use ofvl_model::pose::metrics::pose_error;
 use ofvl_model::pose::{CameraPose, NotLocalizedReason, Verdict, WorldToCamera};
 use ofvl_model::scene_map::{
     Alignment, AlignmentOptions, GrayImage, LazyViews, MapOptions, Query, SceneMap, Support, align,
-    relocalize, wrong_pose_correlation,
+    matched_pose, relocalize, wrong_pose_correlation,
 };
 use ofvl_model::synth::{SynthConfig, write_dataset};
 use tempfile::TempDir;
@@ -106,6 +106,40 @@ fn a_map_survives_its_blob() {
     let misshapen = Tensor::zeros((map.len(), 1), DType::U8, &Device::Cpu).unwrap();
     let error = SceneMap::from_blob(&with(Some(misshapen)), origin).unwrap_err().to_string();
     assert!(error.contains("map.intensity_coarse"), "{error}");
+
+    // The points are stored as i16 steps of their grid; a map written before, with f32
+    // points, loads the same points. Features come with their descriptors or not at all.
+    let stored = candle_core::safetensors::load_buffer(&with_map, &Device::Cpu).unwrap();
+    assert_eq!(stored["map.points"].dtype(), DType::I16);
+    assert!(map.features.len() > 100, "{} features", map.features.len());
+    let rewritten = |edit: &dyn Fn(&mut std::collections::HashMap<String, Tensor>)| {
+        let mut tensors = stored.clone();
+        edit(&mut tensors);
+        let bytes =
+            safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), None).unwrap();
+        SceneMap::from_blob(&bytes, origin)
+    };
+    let as_f32 = rewritten(&|tensors| {
+        let flat: Vec<f32> = map.points.iter().flatten().copied().collect();
+        let points = Tensor::from_vec(flat, (map.len(), 3), &Device::Cpu).unwrap();
+        tensors.insert("map.points".into(), points);
+        tensors.remove("map.points_origin");
+        tensors.remove("map.points_step");
+    });
+    assert_eq!(as_f32.unwrap(), Some(map.clone()));
+    let without_grid = rewritten(&|tensors| {
+        tensors.remove("map.points_step");
+    });
+    assert!(without_grid.unwrap_err().to_string().contains("map.points_step"));
+    let without_features = rewritten(&|tensors| {
+        tensors.remove("map.feature_points");
+        tensors.remove("map.feature_descriptors");
+    });
+    assert!(without_features.unwrap().unwrap().features.is_empty());
+    let half_features = rewritten(&|tensors| {
+        tensors.remove("map.feature_descriptors");
+    });
+    assert!(half_features.unwrap_err().to_string().contains("map.feature_descriptors"));
 }
 
 #[test]
@@ -118,6 +152,7 @@ fn a_calibration_out_of_range_is_refused() {
         focal_px: 262.5,
         keyframes: vec![WorldToCamera::default()],
         wrong_pose_correlation: Some(0.3),
+        features: Vec::new(),
         views: LazyViews::default(),
     };
     let origin = std::path::Path::new("<test>");
@@ -156,6 +191,7 @@ fn images_too_small_or_maps_too_sparse_give_no_alignment() {
         focal_px: 262.5,
         keyframes: vec![WorldToCamera::default()],
         wrong_pose_correlation: None,
+        features: Vec::new(),
         views: LazyViews::default(),
     };
     let k = Intrinsics { fx: 525.0, fy: 525.0, cx: 320.0, cy: 240.0 };
@@ -226,23 +262,26 @@ fn a_frame_is_found_from_the_keyframes_alone() {
     assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
 }
 
-#[test]
-fn a_frame_that_no_keyframe_looks_like_is_found_from_the_maps_views() {
-    let (_dir, scenes) = rooms();
-    let frames = train_frames(&scenes[0]);
-    let frame = &frames[27];
-    // The only keyframes stand beside the frame's camera looking elsewhere (turned about the
-    // rooms' up, +z): a search about them alone does not reach the frame's view.
+/// The map of `frames` whose only keyframes stand beside `frame`'s camera looking elsewhere
+/// (turned about the rooms' up, +z).
+fn map_looking_away_from(frames: &[Frame], frame: &Frame) -> SceneMap {
     let keyframes = [90.0f64, 180.0].map(|deg| {
         let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), deg.to_radians());
         let centre = frame.pose.translation.vector + Vector3::new(0.2, -0.15, 0.05);
         let pose = Isometry3::from_parts(Translation3::from(centre), turn * frame.pose.rotation);
         WorldToCamera::from_camera_to_world(&pose)
     });
-    let map = SceneMap {
-        keyframes: keyframes.to_vec(),
-        ..SceneMap::build(&frames, &uncalibrated()).unwrap()
-    };
+    SceneMap { keyframes: keyframes.to_vec(), ..SceneMap::build(frames, &uncalibrated()).unwrap() }
+}
+
+#[test]
+fn a_frame_that_no_keyframe_looks_like_is_found_from_the_maps_views() {
+    let (_dir, scenes) = rooms();
+    let frames = train_frames(&scenes[0]);
+    let frame = &frames[27];
+    // The only keyframes stand beside the frame's camera looking elsewhere: a search about
+    // them alone does not reach the frame's view.
+    let map = map_looking_away_from(&frames, frame);
     let image = GrayImage::from_rgb(&frame.load_color().unwrap());
     let options = AlignmentOptions::default();
     let query = Query::new(&map, &image, &frame.intrinsics, &options).unwrap();
@@ -256,6 +295,37 @@ fn a_frame_that_no_keyframe_looks_like_is_found_from_the_maps_views() {
     let found = relocalize(&map, &query, &Support::default(), &options).unwrap();
     let error = error(&found);
     assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
+}
+
+#[test]
+fn a_frame_whose_views_no_start_reaches_is_found_from_the_maps_features() {
+    let (_dir, scenes) = rooms();
+    let frames = train_frames(&scenes[0]);
+    let frame = &frames[27];
+    // The only keyframes look elsewhere, and no view of the map is tried: no start of the
+    // search reaches the frame's view.
+    let map = map_looking_away_from(&frames, frame);
+    let image = GrayImage::from_rgb(&frame.load_color().unwrap());
+    let options = AlignmentOptions { retrieved_views: 0, ..AlignmentOptions::default() };
+    let query = Query::new(&map, &image, &frame.intrinsics, &options).unwrap();
+    let error = |pose: &WorldToCamera| pose_error(&camera_to_world(pose), &frame.pose);
+    let missed = relocalize(&map, &query, &Support::default(), &options);
+    assert!(missed.is_none_or(|a| error(&a.pose).translation_m > 0.1), "{missed:?}");
+
+    // The frame's corners matched to the map's (the map samples every 2nd frame, not this
+    // one) put the camera within centimetres, and the descent from there to the truth.
+    let matched = matched_pose(&map, &image, &frame.intrinsics).expect("a matched pose");
+    assert!(error(&matched).translation_m < 0.05, "{:?}", error(&matched));
+    let support = Support { matched: Some(&matched), ..Support::default() };
+    let found = relocalize(&map, &query, &support, &options).unwrap();
+    let found_error = error(&found.pose);
+    assert!(found_error.translation_m < 0.01 && found_error.rotation_deg < 0.5, "{found_error:?}");
+    // Near the matched pose, the hypotheses' threshold applies.
+    assert_eq!(found.required, options.min_correlation_hypothesis);
+
+    // A map without features gives no matched pose.
+    let plain = SceneMap { features: Vec::new(), ..map.clone() };
+    assert!(matched_pose(&plain, &image, &frame.intrinsics).is_none());
 }
 
 /// The network's output for `frame` as if it were exact: its ground-truth coordinates, with
@@ -419,6 +489,7 @@ fn wall_map(k: &Intrinsics, period: Option<i64>) -> SceneMap {
         focal_px: k.fx as f32,
         keyframes: Vec::new(),
         wrong_pose_correlation: None,
+        features: Vec::new(),
         views: LazyViews::default(),
     };
     for i in -400..400 {
@@ -449,7 +520,7 @@ fn a_view_of_wallpaper_that_repeats_is_ambiguous() {
         1.0,
     ));
     let hypotheses = std::slice::from_ref(&hypothesis);
-    let support = Support { solver: None, hypotheses };
+    let support = Support { hypotheses, ..Support::default() };
     let align_view = |period, support: &Support<'_>| {
         let map = wall_map(&k, period);
         let image = GrayImage::from_rgb(&wall_view(0.2, &k, period));
@@ -468,7 +539,7 @@ fn a_view_of_wallpaper_that_repeats_is_ambiguous() {
     // Wallpaper that repeats every 0.5 m: the view fits each copy as well, and is refused.
     // So too when the search's pose is near the solver's and scores high: a pose found by
     // the search is always looked beside, never settled at once.
-    let near_solver = Support { solver: Some(&hypothesis), hypotheses };
+    let near_solver = Support { solver: Some(&hypothesis), hypotheses, ..Support::default() };
     for support in [support, near_solver] {
         let repeating = align_view(Some(10), &support);
         assert!(repeating.passes(), "{repeating:?}");

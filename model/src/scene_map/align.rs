@@ -191,7 +191,7 @@ struct Level {
 
 /// Intrinsics of an image resized by `scale` whose pixel x is centred at (x + 0.5) / scale
 /// - 0.5 in the original.
-fn resized(k: &Intrinsics, scale: f64) -> Intrinsics {
+pub(super) fn resized(k: &Intrinsics, scale: f64) -> Intrinsics {
     Intrinsics {
         fx: k.fx * scale,
         fy: k.fy * scale,
@@ -560,6 +560,11 @@ pub struct Support<'a> {
     /// The network's other hypotheses ([`crate::pose::ranked_hypotheses`]):
     /// [`AlignmentOptions::min_correlation_hypothesis`] near any of them.
     pub hypotheses: &'a [WorldToCamera],
+    /// The pose of the query's corners matched to the map's features
+    /// ([`super::matched_pose`]): evidence of the image's own, independent of the network,
+    /// as strong as one of its hypotheses ([`AlignmentOptions::min_correlation_hypothesis`]
+    /// near it); [`relocalize`] descends from it first.
+    pub matched: Option<&'a WorldToCamera>,
 }
 
 impl Support<'_> {
@@ -571,7 +576,7 @@ impl Support<'_> {
         alignment.near_solver = self.solver.is_some_and(near);
         (alignment.required, alignment.required_points) = if alignment.near_solver {
             (options.min_correlation, options.min_points)
-        } else if self.hypotheses.iter().any(near) {
+        } else if self.hypotheses.iter().chain(self.matched).any(near) {
             (options.min_correlation_hypothesis, options.min_points)
         } else {
             (options.min_correlation_far, options.min_points_far.max(options.min_points))
@@ -596,7 +601,7 @@ pub fn align(
         keep: options.starts,
     };
     let turns = search_turns(map, level, start, &search, min_points(options, coarsest));
-    let support = Support { solver: Some(start), hypotheses: &[] };
+    let support = Support { solver: Some(start), ..Support::default() };
     let turns = turns.into_iter().map(|(_, turn)| turn);
     descend_from(map, query, turns, &support, Settle::Now, options)
 }
@@ -617,6 +622,14 @@ pub fn relocalize(
     let (coarsest, level) = query.coarsest();
     let min_points = min_points(options, coarsest);
     let search = Search::rough(options, 2);
+    // The matched pose is a few centimetres off where its matches are right: one descent
+    // from the best turn around it, before any other start.
+    let from_features: Vec<WorldToCamera> = support
+        .matched
+        .iter()
+        .flat_map(|pose| search_turns(map, level, pose, &Search::rough(options, 1), min_points))
+        .map(|(_, turn)| turn)
+        .collect();
     let mut turns: Vec<(f64, WorldToCamera)> = support
         .hypotheses
         .iter()
@@ -676,7 +689,7 @@ pub fn relocalize(
     // vouches for none of them as it does for the solver's. Each is checked against every
     // start and beside it (base room c3: two poses 21 and 40 cm off, a copy of the view
     // along its stripes, had settled at 0.83; the look beside alone caught one of them).
-    let starts = from_network.into_iter().chain(from_views);
+    let starts = from_features.into_iter().chain(from_network).chain(from_views);
     descend_from(map, query, starts, support, Settle::Never, options)
 }
 
@@ -958,6 +971,7 @@ mod tests {
             focal_px: 100.0,
             keyframes: Vec::new(),
             wrong_pose_correlation: wrong,
+            features: Vec::new(),
             views: Default::default(),
         };
         let thresholds = |wrong| {
@@ -1000,7 +1014,7 @@ mod tests {
     fn a_pose_near_no_support_needs_more_of_the_map_in_view() {
         let options = AlignmentOptions::default();
         let solver = at(0.0, 0.0).pose;
-        let support = Support { solver: Some(&solver), hypotheses: &[] };
+        let support = Support { solver: Some(&solver), ..Support::default() };
         let judged = |x: f64, points: usize| {
             let mut alignment = Alignment { points, ..at(x, 0.8) };
             support.judge(&mut alignment, &options);

@@ -15,6 +15,7 @@
 mod align;
 mod calibration;
 mod depth;
+mod features;
 mod gray;
 mod views;
 
@@ -28,22 +29,27 @@ use rayon::prelude::*;
 
 pub use align::{Alignment, AlignmentOptions, Query, Support, align, relocalize};
 pub use calibration::wrong_pose_correlation;
+pub use features::{Descriptor, matched_pose};
 pub use gray::GrayImage;
 
 use crate::Error;
-use crate::dataset::{Frame, evenly_spread};
+use crate::dataset::{DepthMap, Frame, evenly_spread};
 use crate::pose::WorldToCamera;
 use depth::{CLEAN_NOISE_M, NoisyDepth, Surface, surface_depth};
 
 /// Tensor names in a scene blob (all under [`TENSOR_PREFIX`]).
 pub const TENSOR_PREFIX: &str = "map.";
 const POINTS: &str = "map.points";
+const POINTS_ORIGIN: &str = "map.points_origin";
+const POINTS_STEP: &str = "map.points_step";
 const INTENSITY: &str = "map.intensity";
 const DETAIL: &str = "map.detail";
 const INTENSITY_COARSE: &str = "map.intensity_coarse";
 const FOCAL: &str = "map.focal_px";
 const KEYFRAMES: &str = "map.keyframes";
 const WRONG_POSE_CORRELATION: &str = "map.wrong_pose_correlation";
+const FEATURE_POINTS: &str = "map.feature_points";
+const FEATURE_DESCRIPTORS: &str = "map.feature_descriptors";
 
 /// How far a map's calibration of the far threshold is: `done` of its `frames` measured.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -76,6 +82,12 @@ pub struct MapOptions {
     /// correlation of a wrong pose is measured ([`SceneMap::wrong_pose_correlation`]); 0:
     /// none, the far threshold stays [`AlignmentOptions::min_correlation_far`].
     pub calibration_frames: usize,
+    /// Corners detected per sampled training frame for the map's features (0: none).
+    pub features_per_frame: usize,
+    /// One feature per voxel of this size (metres), the strongest corner.
+    pub feature_voxel_m: f32,
+    /// Most features kept; above it their voxel grows until they fit (44 bytes each).
+    pub max_features: usize,
 }
 
 impl Default for MapOptions {
@@ -88,6 +100,9 @@ impl Default for MapOptions {
             max_keyframes: 64,
             refine_noisy_depth: true,
             calibration_frames: 24,
+            features_per_frame: 500,
+            feature_voxel_m: 0.05,
+            max_features: 10_000,
         }
     }
 }
@@ -117,9 +132,21 @@ pub struct SceneMap {
     /// image alone carries. `None` for maps not measured (written before it existed, with
     /// [`MapOptions::calibration_frames`] 0, or where no descent saw enough of the map).
     pub wrong_pose_correlation: Option<f32>,
+    /// Corners of the training frames with their descriptors and surface points, detected
+    /// at the training frames' own resolution ([`SceneMap::feature_focal_px`]); matched to a
+    /// query's, they give [`relocalize`] a start where the network's poses are far off.
+    /// Empty in maps written before they existed.
+    pub features: Vec<MapFeature>,
     /// The map rendered from the keyframes' positions in every direction, built on first use
     /// by [`relocalize`].
     pub views: LazyViews,
+}
+
+/// A corner of a training frame: where it lies (world frame, metres) and its descriptor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MapFeature {
+    pub point: [f32; 3],
+    pub descriptor: Descriptor,
 }
 
 /// Pyramid levels above the map's own scale whose brightness a map stores.
@@ -141,6 +168,12 @@ impl SceneMap {
     /// bounded by bytes.
     pub fn views_bytes(&self) -> usize {
         views::ViewBank::max_bytes(self.keyframes.len())
+    }
+
+    /// The focal length (pixels) the features were detected at: the training frames' own,
+    /// twice the brightness's (sampled at half resolution).
+    pub fn feature_focal_px(&self) -> f32 {
+        2.0 * self.focal_px
     }
 
     fn views(&self) -> &views::ViewBank {
@@ -196,12 +229,20 @@ impl SceneMap {
             .first()
             .ok_or_else(|| Error::InvalidInput("a scene map needs training frames".into()))?;
         let focal_px = (first.intrinsics.fx / 2.0) as f32;
-        let mut per_frame: Vec<Vec<Sample>> = chosen
+        let (mut per_frame, features): (Vec<Vec<Sample>>, Vec<Vec<FeatureSample>>) = chosen
             .par_iter()
-            .map(|frame| frame_samples(frame, options))
-            .collect::<Result<_, _>>()?;
+            .map(|frame| {
+                let (rgb, depth) = (frame.load_color()?, frame.load_depth()?);
+                let gray = GrayImage::from_rgb(&rgb);
+                let features = frame_features(frame, &gray, &depth, options);
+                Ok((frame_samples(frame, &gray, &depth, options), features))
+            })
+            .collect::<Result<Vec<_>, Error>>()?
+            .into_iter()
+            .unzip();
         depth::refine_noisy_samples(&chosen, &mut per_frame)?;
         let samples: Vec<Sample> = per_frame.into_iter().flatten().collect();
+        let features: Vec<FeatureSample> = features.into_iter().flatten().collect();
         let keyframe_step = frames.len().div_ceil(options.max_keyframes.max(1)).max(1);
         // Stored as f32: keep exactly what a blob will hold.
         let keyframes = frames
@@ -214,22 +255,19 @@ impl SceneMap {
                 )
             })
             .collect::<Result<_, _>>()?;
-        let mut voxel = options.voxel_m;
-        let kept = loop {
-            let kept = strongest_per_voxel(&samples, voxel);
-            if kept.len() <= options.max_points {
-                break kept;
-            }
-            voxel *= 1.25;
-        };
+        let strengths: Vec<([f32; 3], f32)> =
+            samples.iter().map(|s| (s.point, s.gradient)).collect();
+        let kept = thinned(&strengths, options.voxel_m, options.max_points);
         let mut map = SceneMap {
-            points: kept.iter().map(|&i| samples[i].point).collect(),
+            // On the grid a blob stores them on: the map measured here is the one loaded.
+            points: kept.iter().map(|&i| samples[i].point.map(on_point_grid)).collect(),
             intensity: kept.iter().map(|&i| samples[i].intensity).collect(),
             intensity_coarse: kept.iter().map(|&i| samples[i].intensity_coarse).collect(),
             detail: kept.iter().map(|&i| samples[i].detail).collect(),
             focal_px,
             keyframes,
             wrong_pose_correlation: None,
+            features: strongest_features(&features, options),
             views: LazyViews::default(),
         };
         let calibration = calibration_frames(frames, options);
@@ -257,11 +295,9 @@ impl SceneMap {
     /// The map as scene-blob tensors.
     pub fn tensors(&self) -> Result<BTreeMap<String, Tensor>, Error> {
         let n = self.points.len();
-        let flat: Vec<f32> = self.points.iter().flatten().copied().collect();
         let keyframes: Vec<f32> = self.keyframes.iter().flat_map(keyframe_values).collect();
         let device = &Device::Cpu;
         let mut tensors = BTreeMap::from([
-            (POINTS.to_string(), Tensor::from_vec(flat, (n, 3), device)?),
             (INTENSITY.to_string(), Tensor::from_vec(self.intensity.clone(), n, device)?),
             (DETAIL.to_string(), Tensor::from_vec(self.detail.clone(), n, device)?),
             (
@@ -278,11 +314,55 @@ impl SceneMap {
                 Tensor::from_vec(keyframes, (self.keyframes.len(), 12), device)?,
             ),
         ]);
+        tensors.extend(self.points_tensors()?);
         if let Some(wrong) = self.wrong_pose_correlation {
             let tensor = Tensor::from_vec(vec![wrong], 1, device)?;
             tensors.insert(WRONG_POSE_CORRELATION.to_string(), tensor);
         }
+        if !self.features.is_empty() {
+            let m = self.features.len();
+            let points = self.features.iter().flat_map(|f| f.point).collect();
+            let descriptors =
+                self.features.iter().flat_map(|f| f.descriptor.map(u64::to_le_bytes)).flatten();
+            let descriptors =
+                Tensor::from_vec(descriptors.collect(), (m, DESCRIPTOR_BYTES), device)?;
+            tensors.insert(FEATURE_POINTS.to_string(), Tensor::from_vec(points, (m, 3), device)?);
+            tensors.insert(FEATURE_DESCRIPTORS.to_string(), descriptors);
+        }
         Ok(tensors)
+    }
+
+    /// The points as blob tensors: whole steps of [`POINT_STEP_M`] from a whole-metre origin
+    /// in i16 (6 bytes a point instead of 12; the map's points are on that grid), or f32
+    /// where the map spans more than the i16 steps reach (16 m).
+    fn points_tensors(&self) -> Result<Vec<(String, Tensor)>, Error> {
+        let device = &Device::Cpu;
+        let n = self.points.len();
+        let origin: [f32; 3] = std::array::from_fn(|axis| {
+            let (low, high) =
+                self.points.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), p| {
+                    (l.min(p[axis]), h.max(p[axis]))
+                });
+            if n == 0 { 0.0 } else { (0.5 * (low + high)).round() }
+        });
+        let steps: Option<Vec<i16>> = self
+            .points
+            .iter()
+            .flat_map(|p| (0..3).map(move |axis| (p[axis], origin[axis])))
+            .map(|(value, origin)| {
+                let step = ((value - origin) / POINT_STEP_M).round();
+                (step.abs() <= f32::from(i16::MAX)).then_some(step as i16)
+            })
+            .collect();
+        let Some(steps) = steps else {
+            let flat: Vec<f32> = self.points.iter().flatten().copied().collect();
+            return Ok(vec![(POINTS.to_string(), Tensor::from_vec(flat, (n, 3), device)?)]);
+        };
+        Ok(vec![
+            (POINTS.to_string(), Tensor::from_vec(steps, (n, 3), device)?),
+            (POINTS_ORIGIN.to_string(), Tensor::from_vec(origin.to_vec(), 3, device)?),
+            (POINTS_STEP.to_string(), Tensor::from_vec(vec![POINT_STEP_M], 1, device)?),
+        ])
     }
 
     /// Takes the map's tensors out of a scene blob's tensors: `None` when the blob has no
@@ -296,15 +376,26 @@ impl SceneMap {
         let coarse = tensors.remove(INTENSITY_COARSE);
         // Optional: maps written before it existed keep the default far threshold.
         let wrong = tensors.remove(WRONG_POSE_CORRELATION);
+        // With i16 points: their grid.
+        let grid = (tensors.remove(POINTS_ORIGIN), tensors.remove(POINTS_STEP));
+        // Optional, together: maps written before them have no features.
+        let feature_parts = (tensors.remove(FEATURE_POINTS), tensors.remove(FEATURE_DESCRIPTORS));
         let stray = tensors.keys().find(|k| k.starts_with(TENSOR_PREFIX)).cloned();
         if let Some(name) = stray {
             return Err(Error::bad_file(origin, format!("unexpected map tensor {name}")));
         }
         if parts.iter().all(Option::is_none) {
             // An optional part alone is a map that lost its points, not a blob without one.
-            let lone = [(INTENSITY_COARSE, &coarse), (WRONG_POSE_CORRELATION, &wrong)]
-                .into_iter()
-                .find_map(|(name, part)| part.as_ref().map(|_| name));
+            let lone = [
+                (INTENSITY_COARSE, &coarse),
+                (WRONG_POSE_CORRELATION, &wrong),
+                (FEATURE_POINTS, &feature_parts.0),
+                (FEATURE_DESCRIPTORS, &feature_parts.1),
+                (POINTS_ORIGIN, &grid.0),
+                (POINTS_STEP, &grid.1),
+            ]
+            .into_iter()
+            .find_map(|(name, part)| part.as_ref().map(|_| name));
             return match lone {
                 None => Ok(None),
                 Some(name) => Err(Error::bad_file(origin, format!("{name} without a map"))),
@@ -317,13 +408,7 @@ impl SceneMap {
         };
         let bad = |what: String| Error::bad_file(origin, what);
         let n = points.dims().first().copied().unwrap_or(0);
-        if points.dims() != [n, 3] || points.dtype() != DType::F32 {
-            return Err(bad(format!(
-                "map.points is {:?} {:?}, expected f32 [N, 3]",
-                points.dtype(),
-                points.dims()
-            )));
-        }
+        let points = stored_points(&points, grid, origin)?;
         for (name, t) in [(INTENSITY, &intensity), (DETAIL, &detail)] {
             if t.dims() != [n] || t.dtype() != DType::U8 {
                 let (dtype, dims) = (t.dtype(), t.dims());
@@ -371,8 +456,15 @@ impl SceneMap {
             .iter()
             .map(|k| keyframe_pose(k, origin))
             .collect::<Result<Vec<_>, _>>()?;
-        let points: Vec<[f32; 3]> =
-            points.to_vec2::<f32>()?.into_iter().map(|p| [p[0], p[1], p[2]]).collect();
+        let features = match feature_parts {
+            (None, None) => Vec::new(),
+            (Some(points), Some(descriptors)) => map_features(&points, &descriptors, origin)?,
+            _ => {
+                let message =
+                    "map features need both map.feature_points and map.feature_descriptors";
+                return Err(bad(message.into()));
+            }
+        };
         let finite = points.iter().flatten().all(|v| v.is_finite());
         if !(finite && focal_px.is_finite() && focal_px > 0.0) {
             return Err(bad("map has non-finite points or a bad focal length".into()));
@@ -385,6 +477,7 @@ impl SceneMap {
             focal_px,
             keyframes,
             wrong_pose_correlation,
+            features,
             views: LazyViews::default(),
         }))
     }
@@ -433,10 +526,13 @@ fn keyframe_pose(values: &[f32], origin: &Path) -> Result<WorldToCamera, Error> 
 
 /// One frame's candidate points: the strongest-gradient pixel of each 4x4 block at half
 /// resolution, where the gradient is at least the minimum and the depth is valid.
-fn frame_samples(frame: &Frame, options: &MapOptions) -> Result<Vec<Sample>, Error> {
-    let rgb = frame.load_color()?;
-    let depth = frame.load_depth()?;
-    let half = GrayImage::from_rgb(&rgb).half();
+fn frame_samples(
+    frame: &Frame,
+    gray: &GrayImage,
+    depth: &DepthMap,
+    options: &MapOptions,
+) -> Vec<Sample> {
+    let half = gray.half();
     let detail = detail_image(&half);
     let mut coarse = vec![half.pyramid_down()];
     coarse.push(coarse[0].pyramid_down());
@@ -472,7 +568,7 @@ fn frame_samples(frame: &Frame, options: &MapOptions) -> Result<Vec<Sample>, Err
             depths.sort_by(f32::total_cmp);
             let surface = options
                 .refine_noisy_depth
-                .then(|| surface_depth(&depth, x, y, 0.5 * (depths[1] + depths[2])))
+                .then(|| surface_depth(depth, x, y, 0.5 * (depths[1] + depths[2])))
                 .flatten();
             candidates.push((x, y, gradient, depths, mean, surface));
         }
@@ -531,7 +627,158 @@ fn frame_samples(frame: &Frame, options: &MapOptions) -> Result<Vec<Sample>, Err
             noisy_depth,
         });
     }
-    Ok(samples)
+    samples
+}
+
+/// The grid a map's points lie on (metres, a power of two: 0.24 mm); i16 steps of it
+/// reach 8 m either way from a whole-metre origin.
+const POINT_STEP_M: f32 = 1.0 / 4096.0;
+
+/// `value` (metres) on the grid of [`POINT_STEP_M`]; exact in f32 within 4 km of the origin.
+fn on_point_grid(value: f32) -> f32 {
+    (value / POINT_STEP_M).round() * POINT_STEP_M
+}
+
+/// A blob's points: f32 [N, 3], or i16 [N, 3] steps of `grid` (origin f32 [3], step f32
+/// [1]).
+fn stored_points(
+    points: &Tensor,
+    grid: (Option<Tensor>, Option<Tensor>),
+    origin: &Path,
+) -> Result<Vec<[f32; 3]>, Error> {
+    let bad = |what: String| Error::bad_file(origin, what);
+    let n = points.dims().first().copied().unwrap_or(0);
+    let (dtype, dims) = (points.dtype(), points.dims());
+    if dims != [n, 3] {
+        return Err(bad(format!("{POINTS} is {dtype:?} {dims:?}, expected [N, 3]")));
+    }
+    match (dtype, grid) {
+        (DType::F32, (None, None)) => {
+            Ok(points.to_vec2::<f32>()?.into_iter().map(|p| [p[0], p[1], p[2]]).collect())
+        }
+        (DType::I16, (Some(grid_origin), Some(step))) => {
+            let ok = grid_origin.dims() == [3]
+                && grid_origin.dtype() == DType::F32
+                && step.dims() == [1]
+                && step.dtype() == DType::F32;
+            if !ok {
+                let message = format!("{POINTS_ORIGIN} must be f32 [3] and {POINTS_STEP} f32 [1]");
+                return Err(bad(message));
+            }
+            let grid_origin = grid_origin.to_vec1::<f32>()?;
+            let step = step.to_vec1::<f32>()?[0];
+            if !(step.is_finite() && step > 0.0) {
+                return Err(bad(format!("{POINTS_STEP} is {step}, expected a positive length")));
+            }
+            // Whole steps from the origin, as written: exact for the grid's step.
+            let steps = points.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+            Ok(steps
+                .into_iter()
+                .map(|q| std::array::from_fn(|axis| grid_origin[axis] + q[axis] * step))
+                .collect())
+        }
+        (DType::I16, _) => {
+            Err(bad(format!("i16 {POINTS} needs {POINTS_ORIGIN} and {POINTS_STEP}")))
+        }
+        (DType::F32, _) => {
+            Err(bad(format!("f32 {POINTS} takes no {POINTS_ORIGIN} or {POINTS_STEP}")))
+        }
+        _ => Err(bad(format!("{POINTS} is {dtype:?} {dims:?}, expected f32 or i16 [N, 3]"))),
+    }
+}
+
+/// Bytes of a stored descriptor.
+const DESCRIPTOR_BYTES: usize = 32;
+
+/// A candidate feature: surface point, corner strength, descriptor.
+struct FeatureSample {
+    point: [f32; 3],
+    response: f32,
+    descriptor: Descriptor,
+}
+
+/// One frame's corners ([`features::detect`] at its own resolution) where the depth around
+/// them is on one surface: at least 7 of the 3x3 readings within 10 % of their median (a
+/// corner on an object's outline has the wall behind it on one side).
+fn frame_features(
+    frame: &Frame,
+    gray: &GrayImage,
+    depth: &DepthMap,
+    options: &MapOptions,
+) -> Vec<FeatureSample> {
+    if options.features_per_frame == 0 {
+        return Vec::new();
+    }
+    features::detect(gray, options.features_per_frame)
+        .into_iter()
+        .filter_map(|keypoint| {
+            let (x, y) = (keypoint.x.round() as i64, keypoint.y.round() as i64);
+            let mut readings: Vec<f32> =
+                (0..9).filter_map(|n| depth.get(x + n % 3 - 1, y + n / 3 - 1)).collect();
+            readings.sort_by(f32::total_cmp);
+            let median = *readings.get(readings.len() / 2)?;
+            let agree = readings.iter().filter(|d| (*d - median).abs() <= 0.1 * median).count();
+            if agree < 7 || median <= 0.0 {
+                return None;
+            }
+            let (u, v) = (f64::from(keypoint.x), f64::from(keypoint.y));
+            let world = frame.pose * frame.intrinsics.unproject(u, v, f64::from(median));
+            Some(FeatureSample {
+                point: [world.x as f32, world.y as f32, world.z as f32],
+                response: keypoint.response,
+                descriptor: keypoint.descriptor,
+            })
+        })
+        .collect()
+}
+
+/// The strongest corner of each voxel, the voxel grown until at most
+/// [`MapOptions::max_features`] are left; in a deterministic order.
+fn strongest_features(samples: &[FeatureSample], options: &MapOptions) -> Vec<MapFeature> {
+    if options.max_features == 0 || options.feature_voxel_m <= 0.0 {
+        return Vec::new();
+    }
+    let strengths: Vec<([f32; 3], f32)> = samples.iter().map(|s| (s.point, s.response)).collect();
+    thinned(&strengths, options.feature_voxel_m, options.max_features)
+        .into_iter()
+        .map(|i| MapFeature { point: samples[i].point, descriptor: samples[i].descriptor })
+        .collect()
+}
+
+/// Reads stored features: points f32 [M, 3], descriptors u8 [M, 32].
+fn map_features(
+    points: &Tensor,
+    descriptors: &Tensor,
+    origin: &Path,
+) -> Result<Vec<MapFeature>, Error> {
+    let m = points.dims().first().copied().unwrap_or(0);
+    if points.dims() != [m, 3] || points.dtype() != DType::F32 {
+        let (dtype, dims) = (points.dtype(), points.dims());
+        let message = format!("{FEATURE_POINTS} is {dtype:?} {dims:?}, expected f32 [M, 3]");
+        return Err(Error::bad_file(origin, message));
+    }
+    if descriptors.dims() != [m, DESCRIPTOR_BYTES] || descriptors.dtype() != DType::U8 {
+        let (dtype, dims) = (descriptors.dtype(), descriptors.dims());
+        let message = format!(
+            "{FEATURE_DESCRIPTORS} is {dtype:?} {dims:?}, expected u8 [{m}, {DESCRIPTOR_BYTES}]"
+        );
+        return Err(Error::bad_file(origin, message));
+    }
+    let points = points.to_vec2::<f32>()?;
+    if !points.iter().flatten().all(|v| v.is_finite()) {
+        return Err(Error::bad_file(origin, format!("{FEATURE_POINTS} is not finite")));
+    }
+    let descriptors = descriptors.to_vec2::<u8>()?;
+    Ok(points
+        .into_iter()
+        .zip(descriptors)
+        .map(|(p, bytes)| MapFeature {
+            point: [p[0], p[1], p[2]],
+            descriptor: std::array::from_fn(|w| {
+                u64::from_le_bytes(std::array::from_fn(|b| bytes[8 * w + b]))
+            }),
+        })
+        .collect())
 }
 
 /// Brightness minus its local mean (Gaussian of sigma 2 pixels): what is left of an image
@@ -551,20 +798,27 @@ fn encode_detail(detail: f32) -> u8 {
     (128.0 + 254.0 * detail).round().clamp(0.0, 255.0) as u8
 }
 
-/// Indices of the strongest-gradient sample in each voxel, in a deterministic order.
-fn strongest_per_voxel(samples: &[Sample], voxel: f32) -> Vec<usize> {
-    let mut best: HashMap<[i32; 3], usize> = HashMap::new();
-    for (i, s) in samples.iter().enumerate() {
-        let key = s.point.map(|v| (v / voxel).floor() as i32);
-        best.entry(key)
-            .and_modify(|j| {
-                if s.gradient > samples[*j].gradient {
-                    *j = i;
-                }
-            })
-            .or_insert(i);
+/// Indices of the strongest of `candidates` (point, strength) in each voxel, the voxel
+/// grown from `voxel` by a quarter at a time until at most `max` (> 0) are left; in a
+/// deterministic order.
+fn thinned(candidates: &[([f32; 3], f32)], mut voxel: f32, max: usize) -> Vec<usize> {
+    loop {
+        let mut best: HashMap<[i32; 3], usize> = HashMap::new();
+        for (i, (point, strength)) in candidates.iter().enumerate() {
+            let key = point.map(|v| (v / voxel).floor() as i32);
+            best.entry(key)
+                .and_modify(|j| {
+                    if *strength > candidates[*j].1 {
+                        *j = i;
+                    }
+                })
+                .or_insert(i);
+        }
+        if best.len() <= max {
+            let mut kept: Vec<usize> = best.into_values().collect();
+            kept.sort_unstable();
+            return kept;
+        }
+        voxel *= 1.25;
     }
-    let mut kept: Vec<usize> = best.into_values().collect();
-    kept.sort_unstable();
-    kept
 }
