@@ -90,17 +90,17 @@ fn map_options(calibrate: bool) -> MapOptions {
     MapOptions { calibration_frames, ..defaults }
 }
 
-/// What a sampled map holds, for the commands that make one: its points and the far
-/// threshold its calibration gives the service's verdict.
+/// What a sampled map holds, for the commands that make one: its points and features and
+/// the far threshold its calibration gives the service's verdict.
 fn map_summary(map: &SceneMap) -> String {
     let far = AlignmentOptions::default().for_map(map).min_correlation_far;
+    let held = format!("map of {} points and {} features", map.len(), map.features.len());
     match map.wrong_pose_correlation {
-        Some(wrong) if wrong > -1.0 => format!(
-            "map of {} points, wrong poses up to {wrong:.2}: far threshold {far:.2}",
-            map.len()
-        ),
-        Some(_) => format!("map of {} points, no wrong pose: far threshold {far:.2}", map.len()),
-        None => format!("map of {} points, not calibrated: far threshold {far:.2}", map.len()),
+        Some(wrong) if wrong > -1.0 => {
+            format!("{held}, wrong poses up to {wrong:.2}: far threshold {far:.2}")
+        }
+        Some(_) => format!("{held}, no wrong pose: far threshold {far:.2}"),
+        None => format!("{held}, not calibrated: far threshold {far:.2}"),
     }
 }
 
