@@ -347,7 +347,7 @@ mod tests {
     #[test]
     fn a_run_of_nine_wraps_around_the_circle() {
         assert!(has_run_of_nine(0b1_1111_1111));
-        assert!(has_run_of_nine(0b1111_0000_0000_0001_1111));
+        assert!(has_run_of_nine(0b1111_0000_0001_1111));
         assert!(!has_run_of_nine(0b1111_1111));
         assert!(!has_run_of_nine(0b1010_1010_1010_1010));
     }
