@@ -606,7 +606,8 @@ pub fn align(
     descend_from(map, query, turns, &support, Settle::Now, options)
 }
 
-/// Aligns `query` to `map` from many rough starts: the search around each of the network's
+/// Aligns `query` to `map` from many rough starts: first the pose of the query's corners
+/// matched to the map's (`support.matched`), then the search around each of the network's
 /// other hypotheses (`support.hypotheses`) and each keyframe of the map; the best turns of
 /// them all are refined on the coarsest level and ranked again by how well they correlate
 /// there and on the next finer level, and full descents start from the best of those (as
