@@ -10,6 +10,7 @@
 //! patch, turned with it (steered BRIEF; the comparison pattern is our own, drawn once from
 //! a fixed seed).
 
+use std::borrow::Cow;
 use std::sync::LazyLock;
 
 use rayon::prelude::*;
@@ -104,7 +105,8 @@ pub fn detect(image: &GrayImage, max: usize) -> Vec<Keypoint> {
         .map(|level| {
             let quota = (max as f64 * share * shrink.powi(level as i32)).round() as usize;
             let scale = shrink.powi(level as i32);
-            let image = if level == 0 { image.clone() } else { image.shrunk(scale) };
+            let image =
+                if level == 0 { Cow::Borrowed(image) } else { Cow::Owned(image.shrunk(scale)) };
             detect_on_level(&image, quota)
                 .into_iter()
                 .map(|mut keypoint| {
@@ -290,8 +292,11 @@ pub fn matched_pose(map: &SceneMap, image: &GrayImage, k: &Intrinsics) -> Option
         return None;
     }
     let scale = f64::from(map.feature_focal_px()) / k.fx;
-    let (image, k) =
-        if scale < 1.0 { (image.shrunk(scale), resized(k, scale)) } else { (image.clone(), *k) };
+    let (image, k) = if scale < 1.0 {
+        (Cow::Owned(image.shrunk(scale)), resized(k, scale))
+    } else {
+        (Cow::Borrowed(image), *k)
+    };
     let keypoints = detect(&image, QUERY_FEATURES);
     let descriptors: Vec<Descriptor> = map.features.iter().map(|f| f.descriptor).collect();
     let matches = nearest_matches(&keypoints, &descriptors, MAX_MATCH_DISTANCE);
