@@ -29,8 +29,6 @@ pub struct Keypoint {
     /// Pixel (x right, y down; pixel x centred at x).
     pub x: f32,
     pub y: f32,
-    /// Harris response on its pyramid level: the strongest corners are kept.
-    pub response: f32,
     pub descriptor: Descriptor,
 }
 
@@ -157,14 +155,9 @@ fn detect_on_level(image: &GrayImage, quota: usize) -> Vec<Keypoint> {
     let smoothed = image.blurred(SMOOTHING_SIGMA);
     corners
         .into_iter()
-        .map(|(response, x, y)| {
+        .map(|(_, x, y)| {
             let angle = orientation(image, x, y);
-            Keypoint {
-                x: x as f32,
-                y: y as f32,
-                response,
-                descriptor: describe(&smoothed, x, y, angle),
-            }
+            Keypoint { x: x as f32, y: y as f32, descriptor: describe(&smoothed, x, y, angle) }
         })
         .collect()
 }

@@ -84,9 +84,10 @@ pub struct MapOptions {
     pub calibration_frames: usize,
     /// Corners detected per sampled training frame for the map's features (0: none).
     pub features_per_frame: usize,
-    /// One feature per voxel of this size (metres), the strongest corner.
-    pub feature_voxel_m: f32,
-    /// Most features kept; above it their voxel grows until they fit (44 bytes each).
+    /// Most features kept (44 bytes each): all the corners of evenly spaced sampled frames,
+    /// the spacing grown until they fit. Whole frames rather than one corner per voxel: a
+    /// corner seen from several sides keeps a descriptor for each, which is what a query
+    /// from another side matches (docs/scene-map.md, "Features").
     pub max_features: usize,
 }
 
@@ -101,8 +102,7 @@ impl Default for MapOptions {
             refine_noisy_depth: true,
             calibration_frames: 24,
             features_per_frame: 500,
-            feature_voxel_m: 0.05,
-            max_features: 10_000,
+            max_features: 16_000,
         }
     }
 }
@@ -242,7 +242,6 @@ impl SceneMap {
             .unzip();
         depth::refine_noisy_samples(&chosen, &mut per_frame)?;
         let samples: Vec<Sample> = per_frame.into_iter().flatten().collect();
-        let features: Vec<FeatureSample> = features.into_iter().flatten().collect();
         let keyframe_step = frames.len().div_ceil(options.max_keyframes.max(1)).max(1);
         // Stored as f32: keep exactly what a blob will hold.
         let keyframes = frames
@@ -267,7 +266,7 @@ impl SceneMap {
             focal_px,
             keyframes,
             wrong_pose_correlation: None,
-            features: strongest_features(&features, options),
+            features: features_of_spaced_frames(features, options.max_features),
             views: LazyViews::default(),
         };
         let calibration = calibration_frames(frames, options);
@@ -690,10 +689,9 @@ fn stored_points(
 /// Bytes of a stored descriptor.
 const DESCRIPTOR_BYTES: usize = 32;
 
-/// A candidate feature: surface point, corner strength, descriptor.
+/// A candidate feature: surface point and descriptor.
 struct FeatureSample {
     point: [f32; 3],
-    response: f32,
     descriptor: Descriptor,
 }
 
@@ -725,23 +723,24 @@ fn frame_features(
             let world = frame.pose * frame.intrinsics.unproject(u, v, f64::from(median));
             Some(FeatureSample {
                 point: [world.x as f32, world.y as f32, world.z as f32],
-                response: keypoint.response,
                 descriptor: keypoint.descriptor,
             })
         })
         .collect()
 }
 
-/// The strongest corner of each voxel, the voxel grown until at most
-/// [`MapOptions::max_features`] are left; in a deterministic order.
-fn strongest_features(samples: &[FeatureSample], options: &MapOptions) -> Vec<MapFeature> {
-    if options.max_features == 0 || options.feature_voxel_m <= 0.0 {
+/// All the corners of every `step`-th frame from the first, for the smallest `step` that
+/// keeps at most `max` (none where the first frame alone has more); in the frames' order.
+fn features_of_spaced_frames(per_frame: Vec<Vec<FeatureSample>>, max: usize) -> Vec<MapFeature> {
+    let total = |step: usize| -> usize { per_frame.iter().step_by(step).map(Vec::len).sum() };
+    let Some(step) = (1..=per_frame.len()).find(|&step| total(step) <= max) else {
         return Vec::new();
-    }
-    let strengths: Vec<([f32; 3], f32)> = samples.iter().map(|s| (s.point, s.response)).collect();
-    thinned(&strengths, options.feature_voxel_m, options.max_features)
+    };
+    per_frame
         .into_iter()
-        .map(|i| MapFeature { point: samples[i].point, descriptor: samples[i].descriptor })
+        .step_by(step)
+        .flatten()
+        .map(|s| MapFeature { point: s.point, descriptor: s.descriptor })
         .collect()
 }
 
@@ -820,5 +819,45 @@ fn thinned(candidates: &[([f32; 3], f32)], mut voxel: f32, max: usize) -> Vec<us
             return kept;
         }
         voxel *= 1.25;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `counts[f]` corners for frame `f`, each tagged with its frame in `point[0]`.
+    fn frames_of(counts: &[usize]) -> Vec<Vec<FeatureSample>> {
+        counts
+            .iter()
+            .enumerate()
+            .map(|(f, &n)| {
+                let sample = || FeatureSample { point: [f as f32, 0.0, 0.0], descriptor: [0; 4] };
+                (0..n).map(|_| sample()).collect()
+            })
+            .collect()
+    }
+
+    fn frames_kept(features: &[MapFeature]) -> Vec<usize> {
+        let mut frames: Vec<usize> = features.iter().map(|f| f.point[0] as usize).collect();
+        frames.dedup();
+        frames
+    }
+
+    #[test]
+    fn features_come_from_whole_frames_spaced_until_they_fit() {
+        let counts = [3, 3, 3, 3, 3, 3, 3, 3, 3, 3];
+        assert_eq!(features_of_spaced_frames(frames_of(&counts), 100).len(), 30);
+        let kept = features_of_spaced_frames(frames_of(&counts), 12);
+        assert_eq!(kept.len(), 12);
+        assert_eq!(frames_kept(&kept), [0, 3, 6, 9]);
+        // Spacing 2 would keep 15: too many.
+        assert_eq!(frames_kept(&features_of_spaced_frames(frames_of(&counts), 14)), [0, 3, 6, 9]);
+        assert_eq!(
+            frames_kept(&features_of_spaced_frames(frames_of(&counts), 15)),
+            [0, 2, 4, 6, 8]
+        );
+        assert!(features_of_spaced_frames(frames_of(&counts), 2).is_empty());
+        assert!(features_of_spaced_frames(Vec::new(), 10).is_empty());
     }
 }
