@@ -603,11 +603,12 @@ pub fn align(
     let turns = search_turns(map, level, start, &search, min_points(options, coarsest));
     let support = Support { solver: Some(start), ..Support::default() };
     let turns = turns.into_iter().map(|(_, turn)| turn);
-    descend_from(map, query, turns, &support, Settle::Now, options)
+    descend_from(map, query, Vec::new(), turns, &support, Settle::Now, options)
 }
 
 /// Aligns `query` to `map` from many rough starts: first the pose of the query's corners
-/// matched to the map's (`support.matched`), then the search around each of the network's
+/// matched to the map's (`support.matched`), descended from the level below the coarsest
+/// and from the best turn around it, then the search around each of the network's
 /// other hypotheses (`support.hypotheses`) and each keyframe of the map; the best turns of
 /// them all are refined on the coarsest level and ranked again by how well they correlate
 /// there and on the next finer level, and full descents start from the best of those (as
@@ -623,8 +624,22 @@ pub fn relocalize(
     let (coarsest, level) = query.coarsest();
     let min_points = min_points(options, coarsest);
     let search = Search::rough(options, 2);
-    // The matched pose is a few centimetres off where its matches are right: one descent
-    // from the best turn around it, before any other start.
+    // The matched pose is a few centimetres off where its matches are right: close enough
+    // to descend from below the coarsest level, whose blur can pull a right start away where
+    // the lighting differs from the capture's (base room c3: from matched poses 6-8 mm
+    // off, full descents ended 5-36 cm away; from the level below, within 4 mm). Then, for
+    // a matched pose decimetres off, one full descent from the best turn around it, before
+    // any other start.
+    let polished: Vec<Alignment> = support
+        .matched
+        .iter()
+        .filter_map(|pose| {
+            let mut alignment =
+                descend_below(map, query, **pose, coarsest.saturating_sub(1), options)?;
+            support.judge(&mut alignment, options);
+            Some(alignment)
+        })
+        .collect();
     let from_features: Vec<WorldToCamera> = support
         .matched
         .iter()
@@ -691,7 +706,7 @@ pub fn relocalize(
     // start and beside it (base room c3: two poses 21 and 40 cm off, a copy of the view
     // along its stripes, had settled at 0.83; the look beside alone caught one of them).
     let starts = from_features.into_iter().chain(from_network).chain(from_views);
-    descend_from(map, query, starts, support, Settle::Never, options)
+    descend_from(map, query, polished, starts, support, Settle::Never, options)
 }
 
 /// The best `keep` of `poses` by the brightness correlation a descent from each reaches on
@@ -747,7 +762,8 @@ enum Settle {
     Never,
 }
 
-/// Descents from `starts` in order, and the answer among them ([`answer`]). Where `settle`
+/// Descents from `starts` in order, and the answer among them and the poses `aligned`
+/// already (judged by `support`) ([`answer`]). Where `settle`
 /// allows, a pose that passes near the solver's with
 /// [`AlignmentOptions::settle_correlation`] ends the descents at once; any other passing
 /// pose is checked against the remaining starts and then beside it ([`RIVAL_SHIFTS_M`]):
@@ -756,6 +772,7 @@ enum Settle {
 fn descend_from(
     map: &SceneMap,
     query: &Query,
+    mut aligned: Vec<Alignment>,
     starts: impl Iterator<Item = WorldToCamera>,
     support: &Support<'_>,
     settle: Settle,
@@ -769,7 +786,6 @@ fn descend_from(
     // A pose that has not settled is trusted only once every check ran before the
     // deadline.
     let checked = |best: Alignment| Alignment { cut_short: query.out_of_time(), ..best };
-    let mut aligned = Vec::new();
     for start in starts {
         if query.out_of_time() {
             break;
@@ -856,11 +872,22 @@ fn min_points(options: &AlignmentOptions, depth: usize) -> usize {
 fn descend(
     map: &SceneMap,
     query: &Query,
+    pose: WorldToCamera,
+    options: &AlignmentOptions,
+) -> Option<Alignment> {
+    descend_below(map, query, pose, query.coarsest().0, options)
+}
+
+/// [`descend`] from pyramid level `first` (0: the finest) down, for a start already near.
+fn descend_below(
+    map: &SceneMap,
+    query: &Query,
     mut pose: WorldToCamera,
+    first: usize,
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
     let levels = &query.levels;
-    for (depth, level) in levels.iter().enumerate().rev() {
+    for (depth, level) in levels.iter().enumerate().take(first + 1).rev() {
         pose = descend_level(map, level, pose, min_points(options, depth), 1, options)?;
     }
     let finest = evaluate(map, &levels[0], &pose, (1.0, 0.0), None, 1);
