@@ -21,7 +21,7 @@ use crate::pose::{
     RansacOptions, Verdict, WorldToCamera, ranked_hypotheses, solve_pose,
 };
 use crate::scene_map::{
-    AlignmentOptions, GrayImage, Query, SceneMap, Support, align, matched_pose, relocalize,
+    AlignmentOptions, FeatureMatches, GrayImage, Query, SceneMap, Support, align, relocalize,
 };
 
 /// How a frame is localized from the network's output. The RANSAC defaults suit a dense grid
@@ -335,11 +335,13 @@ pub fn check_with_map(
                         &prediction.intrinsics,
                         &options.hypotheses,
                     )?;
-                    let matched = matched_pose(map, &gray, intrinsics);
+                    let features = FeatureMatches::new(map, &gray, intrinsics);
+                    let matched = features.pose();
                     let support = Support {
                         solver: candidate.as_ref(),
                         hypotheses: &hypotheses,
                         matched: matched.as_ref(),
+                        features: Some(&features),
                     };
                     relocalize(map, query, &support, &alignment)
                 }

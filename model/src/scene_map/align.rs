@@ -10,6 +10,7 @@ use nalgebra::{SMatrix, SVector, Vector3, Vector6};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::features::FeatureMatches;
 use super::{GrayImage, SceneMap, detail_image};
 use crate::camera::Intrinsics;
 use crate::pose::WorldToCamera;
@@ -133,6 +134,9 @@ pub struct Alignment {
     pub required: f64,
     /// Visible map points at the finest level.
     pub points: usize,
+    /// How many of the query's corners matched to the map's features this pose agrees with
+    /// ([`FeatureMatches::agreeing`]; 0 where the query's corners were not matched).
+    pub agreeing: usize,
     /// The fewest visible points this alignment needs (more for a pose the image alone
     /// has to carry).
     pub required_points: usize,
@@ -565,6 +569,9 @@ pub struct Support<'a> {
     /// as strong as one of its hypotheses ([`AlignmentOptions::min_correlation_hypothesis`]
     /// near it); [`relocalize`] descends from it first.
     pub matched: Option<&'a WorldToCamera>,
+    /// The query's corners matched to the map's features, which each aligned pose is
+    /// counted against ([`Alignment::agreeing`]).
+    pub features: Option<&'a FeatureMatches>,
 }
 
 impl Support<'_> {
@@ -574,6 +581,7 @@ impl Support<'_> {
         let centre = alignment.pose.centre();
         let near = |support: &WorldToCamera| (centre - support.centre()).norm() <= options.near_m;
         alignment.near_solver = self.solver.is_some_and(near);
+        alignment.agreeing = self.features.map_or(0, |f| f.agreeing(&alignment.pose));
         (alignment.required, alignment.required_points) = if alignment.near_solver {
             (options.min_correlation, options.min_points)
         } else if self.hypotheses.iter().chain(self.matched).any(near) {
@@ -837,24 +845,65 @@ pub(super) fn rough_descent(
 
 /// The answer among aligned poses: the passing one of highest correlation, with a rival
 /// when a distinct pose passes too within [`AlignmentOptions::rival_ratio`] of it (a ratio
-/// test: one match clearly better); when none passes, the best match, for the report.
+/// test: one match clearly better), unless the query's matched corners single out one of
+/// those poses ([`singled_out`]); when none passes, the best match, for the report.
 fn answer(aligned: &[Alignment], options: &AlignmentOptions) -> Option<Alignment> {
     let by_correlation = |a: &&Alignment, b: &&Alignment| a.correlation.total_cmp(&b.correlation);
     let Some(best) = aligned.iter().filter(|a| a.passes()).max_by(by_correlation) else {
         return aligned.iter().max_by(by_correlation).copied();
     };
-    let rival = aligned.iter().find_map(|other| {
-        let difference = other.pose.difference(&best.pose);
-        let distinct = difference.translation_m > options.distinct_m
-            || difference.rotation_deg > options.distinct_deg;
-        (other.passes() && distinct && other.correlation >= options.rival_ratio * best.correlation)
-            .then_some(Rival {
-                correlation: other.correlation,
-                distance_m: difference.translation_m,
-            })
+    let contenders: Vec<&Alignment> = aligned
+        .iter()
+        .filter(|a| a.passes() && a.correlation >= options.rival_ratio * best.correlation)
+        .collect();
+    let rival = contenders.iter().find_map(|other| {
+        distinct(other, best, options).then(|| Rival {
+            correlation: other.correlation,
+            distance_m: other.pose.difference(&best.pose).translation_m,
+        })
     });
-    Some(Alignment { rival, ..*best })
+    match rival.and(singled_out(&contenders, options)) {
+        Some(chosen) => Some(Alignment { rival: None, ..*chosen }),
+        None => Some(Alignment { rival, ..*best }),
+    }
 }
+
+/// Whether two aligned poses are different answers ([`AlignmentOptions::distinct_m`],
+/// [`AlignmentOptions::distinct_deg`]).
+fn distinct(a: &Alignment, b: &Alignment, options: &AlignmentOptions) -> bool {
+    let difference = a.pose.difference(&b.pose);
+    difference.translation_m > options.distinct_m || difference.rotation_deg > options.distinct_deg
+}
+
+/// Of poses that match the image about equally well, the one (the best match of those near
+/// it) that at least [`MIN_AGREEING`] of the query's matched corners agree with and every
+/// distinct one a [`AGREEING_MARGIN`]th as many at most. A copy of the view along a
+/// texture's stripes repeats the texture, not the corners of what stands in front of it
+/// (base room c3: five right poses agreeing with 26-100 corners, their copies 0.1-0.4 m
+/// along with 0 or 1; docs/scene-map.md).
+fn singled_out<'a>(
+    contenders: &[&'a Alignment],
+    options: &AlignmentOptions,
+) -> Option<&'a Alignment> {
+    contenders
+        .iter()
+        .filter(|chosen| {
+            chosen.agreeing >= MIN_AGREEING
+                && contenders.iter().all(|other| {
+                    !distinct(other, chosen, options)
+                        || other.agreeing * AGREEING_MARGIN <= chosen.agreeing
+                })
+        })
+        .max_by(|a, b| a.correlation.total_cmp(&b.correlation))
+        .copied()
+}
+
+/// Fewest matched corners agreeing with a pose for them to single it out ([`singled_out`]):
+/// as many as a matched pose needs.
+const MIN_AGREEING: usize = 15;
+/// How many times more matched corners agree with a pose that they single out than with
+/// any distinct pose about as good.
+const AGREEING_MARGIN: usize = 3;
 
 /// Camera shifts (x right, y down; metres) from which [`descend_from`] looks beside a pose
 /// for a copy of the view (a wall of stripes or a row of equal shelves aligns it again one
@@ -898,6 +947,7 @@ fn descend_below(
         // strictest.
         required: options.min_correlation_far,
         points: finest.points,
+        agreeing: 0,
         required_points: options.min_points_far.max(options.min_points),
         near_solver: false,
         rival: None,
@@ -981,6 +1031,7 @@ mod tests {
             correlation,
             required: 0.25,
             points: 5000,
+            agreeing: 0,
             required_points: 1000,
             near_solver: true,
             rival: None,
@@ -1036,6 +1087,28 @@ mod tests {
         assert_eq!(answer(&[at(0.0, 0.5), at(0.01, 0.49), at(0.6, 0.2)]).rival, None);
         // None passes: the best match, for the report.
         assert_eq!(answer(&[at(0.0, 0.1), at(0.5, 0.2)]).correlation, 0.2);
+    }
+
+    #[test]
+    fn matched_corners_single_out_one_of_two_copies_only_when_they_clearly_agree() {
+        let options = AlignmentOptions::default();
+        let answer = |aligned: &[Alignment]| answer(aligned, &options).unwrap();
+        let agreeing = |x, correlation, agreeing| Alignment { agreeing, ..at(x, correlation) };
+        // The copy scores a little better, the corners agree with the other pose alone.
+        let chosen = answer(&[agreeing(0.0, 0.8, 40), agreeing(0.3, 0.85, 1)]);
+        assert_eq!((chosen.pose, chosen.rival), (at(0.0, 0.0).pose, None));
+        // Too few corners, or too many on the copy too: ambiguous as before.
+        for pair in [
+            [agreeing(0.0, 0.8, 12), agreeing(0.3, 0.85, 0)],
+            [agreeing(0.0, 0.8, 40), agreeing(0.3, 0.85, 14)],
+        ] {
+            let ambiguous = answer(&pair);
+            assert_eq!(ambiguous.pose, at(0.3, 0.0).pose);
+            assert!(ambiguous.rival.is_some());
+        }
+        // Without a rival the best match answers, however few corners agree with it.
+        let alone = answer(&[agreeing(0.0, 0.8, 0), agreeing(0.02, 0.75, 40)]);
+        assert_eq!((alone.pose, alone.rival), (at(0.0, 0.0).pose, None));
     }
 
     #[test]

@@ -13,6 +13,7 @@
 use std::borrow::Cow;
 use std::sync::LazyLock;
 
+use nalgebra::{Point3, Vector3};
 use rayon::prelude::*;
 
 use super::align::resized;
@@ -275,43 +276,89 @@ const MAX_MATCH_DISTANCE: u32 = 50;
 /// Fewest RANSAC inliers for a matched pose to be a start.
 const MIN_MATCHED_INLIERS: usize = 15;
 
-/// The pose of `image` (intrinsics `k`) from its corners matched to the map's features:
-/// RANSAC-PnP on the matches, at the scale the features were detected at (the image shrunk
-/// to it where its focal length is longer). A start for [`super::relocalize`], not an
-/// answer: the alignment refines it and the verdict judges it. `None` when the map has no
-/// features or too few matches agree on a pose.
+/// A query's corners matched to the map's features, at the scale the features were
+/// detected at (the image shrunk to it where its focal length is longer).
+#[derive(Debug, Clone)]
+pub struct FeatureMatches {
+    /// Each match's corner pixel, at the features' scale.
+    pixels: Vec<[f64; 2]>,
+    /// Each match's map feature.
+    points: Vec<[f64; 3]>,
+    /// The query's intrinsics at the features' scale.
+    k: Intrinsics,
+}
+
+impl FeatureMatches {
+    /// The corners of `image` (intrinsics `k`) matched to the features of `map`; none where
+    /// the map has no features.
+    pub fn new(map: &SceneMap, image: &GrayImage, k: &Intrinsics) -> FeatureMatches {
+        if map.features.is_empty() {
+            return FeatureMatches { pixels: Vec::new(), points: Vec::new(), k: *k };
+        }
+        let scale = f64::from(map.feature_focal_px()) / k.fx;
+        let (image, k) = if scale < 1.0 {
+            (Cow::Owned(image.shrunk(scale)), resized(k, scale))
+        } else {
+            (Cow::Borrowed(image), *k)
+        };
+        let keypoints = detect(&image, QUERY_FEATURES);
+        let descriptors: Vec<Descriptor> = map.features.iter().map(|f| f.descriptor).collect();
+        let matches = nearest_matches(&keypoints, &descriptors, MAX_MATCH_DISTANCE);
+        FeatureMatches {
+            pixels: matches
+                .iter()
+                .map(|&(i, _)| [f64::from(keypoints[i].x), f64::from(keypoints[i].y)])
+                .collect(),
+            points: matches.iter().map(|&(_, j)| map.features[j].point.map(f64::from)).collect(),
+            k,
+        }
+    }
+
+    /// RANSAC-PnP on the matches: a start for [`super::relocalize`], not an answer (the
+    /// alignment refines it and the verdict judges it). `None` when too few matches agree
+    /// on a pose.
+    pub fn pose(&self) -> Option<WorldToCamera> {
+        if self.pixels.len() < MIN_MATCHED_INLIERS {
+            return None;
+        }
+        let input =
+            Correspondences { pixels: &self.pixels, points: &self.points, uncertainties: None };
+        let options = RansacOptions {
+            inlier_threshold_px: AGREEMENT_PX,
+            use_uncertainties: false,
+            max_iterations: 2000,
+            ..RansacOptions::default()
+        };
+        // Degenerate matches (all on one line, say) are no pose, not an error of the query.
+        let estimate = solve_pose(&input, &self.k, &options).ok()?;
+        (estimate.inliers >= MIN_MATCHED_INLIERS).then_some(estimate.candidate).flatten()
+    }
+
+    /// How many matches `pose` projects within [`AGREEMENT_PX`] of their corners: evidence
+    /// for a pose that is independent of the brightness the verdict correlates.
+    pub fn agreeing(&self, pose: &WorldToCamera) -> usize {
+        self.pixels
+            .iter()
+            .zip(&self.points)
+            .filter(|(pixel, point)| {
+                let camera = pose.rotation * Vector3::from(**point) + pose.translation;
+                self.k.project(&Point3::from(camera)).is_some_and(|projected| {
+                    (projected.x - pixel[0]).hypot(projected.y - pixel[1]) <= AGREEMENT_PX
+                })
+            })
+            .count()
+    }
+}
+
+/// How far (pixels at the features' scale) a match may project from its corner and agree
+/// with a pose.
+const AGREEMENT_PX: f64 = 4.0;
+
+/// The pose of `image` (intrinsics `k`) from its corners matched to the map's features
+/// ([`FeatureMatches::pose`]); `None` when the map has no features or too few matches agree
+/// on a pose.
 pub fn matched_pose(map: &SceneMap, image: &GrayImage, k: &Intrinsics) -> Option<WorldToCamera> {
-    if map.features.is_empty() {
-        return None;
-    }
-    let scale = f64::from(map.feature_focal_px()) / k.fx;
-    let (image, k) = if scale < 1.0 {
-        (Cow::Owned(image.shrunk(scale)), resized(k, scale))
-    } else {
-        (Cow::Borrowed(image), *k)
-    };
-    let keypoints = detect(&image, QUERY_FEATURES);
-    let descriptors: Vec<Descriptor> = map.features.iter().map(|f| f.descriptor).collect();
-    let matches = nearest_matches(&keypoints, &descriptors, MAX_MATCH_DISTANCE);
-    if matches.len() < MIN_MATCHED_INLIERS {
-        return None;
-    }
-    let pixels: Vec<[f64; 2]> = matches
-        .iter()
-        .map(|&(i, _)| [f64::from(keypoints[i].x), f64::from(keypoints[i].y)])
-        .collect();
-    let points: Vec<[f64; 3]> =
-        matches.iter().map(|&(_, j)| map.features[j].point.map(f64::from)).collect();
-    let input = Correspondences { pixels: &pixels, points: &points, uncertainties: None };
-    let options = RansacOptions {
-        inlier_threshold_px: 4.0,
-        use_uncertainties: false,
-        max_iterations: 2000,
-        ..RansacOptions::default()
-    };
-    // Degenerate matches (all on one line, say) are no pose, not an error of the query.
-    let estimate = solve_pose(&input, &k, &options).ok()?;
-    (estimate.inliers >= MIN_MATCHED_INLIERS).then_some(estimate.candidate).flatten()
+    FeatureMatches::new(map, image, k).pose()
 }
 
 #[cfg(test)]
