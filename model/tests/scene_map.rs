@@ -17,8 +17,8 @@ use ofvl_model::net::{InferenceNet, MultiSceneNet, NetConfig, export};
 use ofvl_model::pose::metrics::pose_error;
 use ofvl_model::pose::{CameraPose, NotLocalizedReason, Verdict, WorldToCamera};
 use ofvl_model::scene_map::{
-    Alignment, AlignmentOptions, GrayImage, LazyViews, MapOptions, Query, SceneMap, Support, align,
-    matched_pose, relocalize, wrong_pose_correlation,
+    Alignment, AlignmentOptions, FeatureMatches, GrayImage, LazyViews, MapOptions, Query, SceneMap,
+    Support, align, matched_pose, relocalize, wrong_pose_correlation,
 };
 use ofvl_model::synth::{SynthConfig, write_dataset};
 use tempfile::TempDir;
@@ -314,14 +314,24 @@ fn a_frame_whose_views_no_start_reaches_is_found_from_the_maps_features() {
 
     // The frame's corners matched to the map's (the map samples every 2nd frame, not this
     // one) put the camera within centimetres, and the descent from there to the truth.
-    let matched = matched_pose(&map, &image, &frame.intrinsics).expect("a matched pose");
+    let features = FeatureMatches::new(&map, &image, &frame.intrinsics);
+    let matched = features.pose().expect("a matched pose");
     assert!(error(&matched).translation_m < 0.05, "{:?}", error(&matched));
-    let support = Support { matched: Some(&matched), ..Support::default() };
+    let support =
+        Support { matched: Some(&matched), features: Some(&features), ..Support::default() };
     let found = relocalize(&map, &query, &support, &options).unwrap();
     let found_error = error(&found.pose);
     assert!(found_error.translation_m < 0.01 && found_error.rotation_deg < 0.5, "{found_error:?}");
     // Near the matched pose, the hypotheses' threshold applies.
     assert_eq!(found.required, options.min_correlation_hypothesis);
+    // The matched corners agree with the pose found, and few with the camera 0.3 m aside
+    // (what would single out the pose against such a copy of the view).
+    let aside = WorldToCamera {
+        translation: found.pose.translation - Vector3::new(0.3, 0.0, 0.0),
+        ..found.pose
+    };
+    assert!(found.agreeing >= 15, "{} corners agree", found.agreeing);
+    assert!(features.agreeing(&aside) * 3 <= found.agreeing, "{}", features.agreeing(&aside));
 
     // A map without features gives no matched pose.
     let plain = SceneMap { features: Vec::new(), ..map.clone() };
