@@ -87,6 +87,11 @@ pub struct AlignmentCheck {
     pub start: AlignmentStart,
     /// How far the aligned camera is from the solver's pose (metres), when there was one.
     pub shift_m: Option<f64>,
+    /// How many of the image's corners matched to the map's features agree with the aligned
+    /// pose ([`crate::scene_map::Alignment::agreeing`]); only where the pose came from the
+    /// search, which matches them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub corners_agreeing: Option<usize>,
     /// The aligned pose whatever the verdict, for the evaluation's report of how far a
     /// refused pose was from the truth; never serialized, never reported as a pose.
     #[serde(skip)]
@@ -371,6 +376,7 @@ pub fn check_with_map(
         points: aligned.points,
         start,
         shift_m: candidate.map(|c| (aligned.pose.centre() - c.centre()).norm()),
+        corners_agreeing: aligned.agreeing,
         aligned_pose: Some(aligned.pose),
     };
     estimate.verdict = if let Some(rival) = aligned.rival {

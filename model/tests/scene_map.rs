@@ -330,8 +330,9 @@ fn a_frame_whose_views_no_start_reaches_is_found_from_the_maps_features() {
         translation: found.pose.translation - Vector3::new(0.3, 0.0, 0.0),
         ..found.pose
     };
-    assert!(found.agreeing >= 15, "{} corners agree", found.agreeing);
-    assert!(features.agreeing(&aside) * 3 <= found.agreeing, "{}", features.agreeing(&aside));
+    let agreeing = found.agreeing.expect("the corners were matched");
+    assert!(agreeing >= 15, "{agreeing} corners agree");
+    assert!(features.agreeing(&aside) * 3 <= agreeing, "{}", features.agreeing(&aside));
 
     // A map without features gives no matched pose.
     let plain = SceneMap { features: Vec::new(), ..map.clone() };

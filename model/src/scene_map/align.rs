@@ -135,8 +135,8 @@ pub struct Alignment {
     /// Visible map points at the finest level.
     pub points: usize,
     /// How many of the query's corners matched to the map's features this pose agrees with
-    /// ([`FeatureMatches::agreeing`]; 0 where the query's corners were not matched).
-    pub agreeing: usize,
+    /// ([`FeatureMatches::agreeing`]); `None` where the query's corners were not matched.
+    pub agreeing: Option<usize>,
     /// The fewest visible points this alignment needs (more for a pose the image alone
     /// has to carry).
     pub required_points: usize,
@@ -581,7 +581,7 @@ impl Support<'_> {
         let centre = alignment.pose.centre();
         let near = |support: &WorldToCamera| (centre - support.centre()).norm() <= options.near_m;
         alignment.near_solver = self.solver.is_some_and(near);
-        alignment.agreeing = self.features.map_or(0, |f| f.agreeing(&alignment.pose));
+        alignment.agreeing = self.features.map(|f| f.agreeing(&alignment.pose));
         (alignment.required, alignment.required_points) = if alignment.near_solver {
             (options.min_correlation, options.min_points)
         } else if self.hypotheses.iter().chain(self.matched).any(near) {
@@ -885,13 +885,14 @@ fn singled_out<'a>(
     contenders: &[&'a Alignment],
     options: &AlignmentOptions,
 ) -> Option<&'a Alignment> {
+    let agreeing = |a: &Alignment| a.agreeing.unwrap_or(0);
     contenders
         .iter()
         .filter(|chosen| {
-            chosen.agreeing >= MIN_AGREEING
+            agreeing(chosen) >= MIN_AGREEING
                 && contenders.iter().all(|other| {
                     !distinct(other, chosen, options)
-                        || other.agreeing * AGREEING_MARGIN <= chosen.agreeing
+                        || agreeing(other) * AGREEING_MARGIN <= agreeing(chosen)
                 })
         })
         .max_by(|a, b| a.correlation.total_cmp(&b.correlation))
@@ -947,7 +948,7 @@ fn descend_below(
         // strictest.
         required: options.min_correlation_far,
         points: finest.points,
-        agreeing: 0,
+        agreeing: None,
         required_points: options.min_points_far.max(options.min_points),
         near_solver: false,
         rival: None,
@@ -1031,7 +1032,7 @@ mod tests {
             correlation,
             required: 0.25,
             points: 5000,
-            agreeing: 0,
+            agreeing: None,
             required_points: 1000,
             near_solver: true,
             rival: None,
@@ -1093,7 +1094,8 @@ mod tests {
     fn matched_corners_single_out_one_of_two_copies_only_when_they_clearly_agree() {
         let options = AlignmentOptions::default();
         let answer = |aligned: &[Alignment]| answer(aligned, &options).unwrap();
-        let agreeing = |x, correlation, agreeing| Alignment { agreeing, ..at(x, correlation) };
+        let agreeing =
+            |x, correlation, agreeing| Alignment { agreeing: Some(agreeing), ..at(x, correlation) };
         // The copy scores a little better, the corners agree with the other pose alone.
         let chosen = answer(&[agreeing(0.0, 0.8, 40), agreeing(0.3, 0.85, 1)]);
         assert_eq!((chosen.pose, chosen.rival), (at(0.0, 0.0).pose, None));
