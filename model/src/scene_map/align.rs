@@ -134,8 +134,9 @@ pub struct Alignment {
     pub required: f64,
     /// Visible map points at the finest level.
     pub points: usize,
-    /// How many of the query's corners matched to the map's features this pose agrees with
-    /// ([`FeatureMatches::agreeing`]); `None` where the query's corners were not matched.
+    /// How many of the query's distinctive corners matched to the map's features this pose
+    /// agrees with ([`FeatureMatches::agreeing`]); `None` where the query's corners were not
+    /// matched.
     pub agreeing: Option<usize>,
     /// The fewest visible points this alignment needs (more for a pose the image alone
     /// has to carry).
@@ -876,11 +877,11 @@ fn distinct(a: &Alignment, b: &Alignment, options: &AlignmentOptions) -> bool {
 }
 
 /// Of poses that match the image about equally well, the one (the best match of those near
-/// it) that at least [`MIN_AGREEING`] of the query's matched corners agree with and every
-/// distinct one a [`AGREEING_MARGIN`]th as many at most. A copy of the view along a
-/// texture's stripes repeats the texture, not the corners of what stands in front of it
-/// (base room c3: five right poses agreeing with 26-100 corners, their copies 0.1-0.4 m
-/// along with 0 or 1; docs/scene-map.md).
+/// it) that at least [`MIN_AGREEING`] of the query's distinctive matched corners agree with
+/// and every distinct one a [`AGREEING_MARGIN`]th as many at most. A copy of the view along
+/// a texture's stripes repeats the texture, not the corners of what stands in front of it
+/// (base room c3: right poses agreeing with 10-46 distinctive corners, their copies 0.1-0.4
+/// m along with none; docs/scene-map.md).
 fn singled_out<'a>(
     contenders: &[&'a Alignment],
     options: &AlignmentOptions,

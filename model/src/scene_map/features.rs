@@ -284,6 +284,10 @@ pub struct FeatureMatches {
     pixels: Vec<[f64; 2]>,
     /// Each match's map feature.
     points: Vec<[f64; 3]>,
+    /// Whether each match is distinctive: its corner's descriptor is nearer its feature's
+    /// than [`DISTINCTIVE_RATIO`] times that of any feature elsewhere (farther than
+    /// [`ELSEWHERE_M`]; the same corner seen from other frames is not another candidate).
+    distinctive: Vec<bool>,
     /// The query's intrinsics at the features' scale.
     k: Intrinsics,
 }
@@ -293,7 +297,12 @@ impl FeatureMatches {
     /// the map has no features.
     pub fn new(map: &SceneMap, image: &GrayImage, k: &Intrinsics) -> FeatureMatches {
         if map.features.is_empty() {
-            return FeatureMatches { pixels: Vec::new(), points: Vec::new(), k: *k };
+            return FeatureMatches {
+                pixels: Vec::new(),
+                points: Vec::new(),
+                distinctive: Vec::new(),
+                k: *k,
+            };
         }
         let scale = f64::from(map.feature_focal_px()) / k.fx;
         let (image, k) = if scale < 1.0 {
@@ -304,7 +313,23 @@ impl FeatureMatches {
         let keypoints = detect(&image, QUERY_FEATURES);
         let descriptors: Vec<Descriptor> = map.features.iter().map(|f| f.descriptor).collect();
         let matches = nearest_matches(&keypoints, &descriptors, MAX_MATCH_DISTANCE);
+        let distinctive = matches
+            .par_iter()
+            .map(|&(i, j)| {
+                let query = &keypoints[i].descriptor;
+                let at = Vector3::from(map.features[j].point);
+                let elsewhere = map
+                    .features
+                    .iter()
+                    .filter(|f| (Vector3::from(f.point) - at).norm() > ELSEWHERE_M)
+                    .map(|f| hamming(query, &f.descriptor))
+                    .min();
+                let nearest = f64::from(hamming(query, &descriptors[j]));
+                elsewhere.is_none_or(|d| nearest < DISTINCTIVE_RATIO * f64::from(d))
+            })
+            .collect();
         FeatureMatches {
+            distinctive,
             pixels: matches
                 .iter()
                 .map(|&(i, _)| [f64::from(keypoints[i].x), f64::from(keypoints[i].y)])
@@ -334,13 +359,18 @@ impl FeatureMatches {
         (estimate.inliers >= MIN_MATCHED_INLIERS).then_some(estimate.candidate).flatten()
     }
 
-    /// How many matches `pose` projects within [`AGREEMENT_PX`] of their corners: evidence
-    /// for a pose that is independent of the brightness the verdict correlates.
+    /// How many distinctive matches `pose` projects within [`AGREEMENT_PX`] of their
+    /// corners: evidence for a pose that is independent of the brightness the verdict
+    /// correlates. Only distinctive ones: a corner of a repeated object (a row of equal
+    /// shelves) matches whichever copy the capture saw most like the query, and would
+    /// vouch for that copy.
     pub fn agreeing(&self, pose: &WorldToCamera) -> usize {
         self.pixels
             .iter()
             .zip(&self.points)
-            .filter(|(pixel, point)| {
+            .zip(&self.distinctive)
+            .filter(|(_, distinctive)| **distinctive)
+            .filter(|((pixel, point), _)| {
                 let camera = pose.rotation * Vector3::from(**point) + pose.translation;
                 self.k.project(&Point3::from(camera)).is_some_and(|projected| {
                     (projected.x - pixel[0]).hypot(projected.y - pixel[1]) <= AGREEMENT_PX
@@ -353,6 +383,11 @@ impl FeatureMatches {
 /// How far (pixels at the features' scale) a match may project from its corner and agree
 /// with a pose.
 const AGREEMENT_PX: f64 = 4.0;
+/// A match is distinctive when its descriptor distance is under this share of the nearest
+/// feature's elsewhere (Lowe's ratio test).
+const DISTINCTIVE_RATIO: f64 = 0.8;
+/// Features farther than this (metres) from a match's feature are elsewhere.
+const ELSEWHERE_M: f32 = 0.1;
 
 /// The pose of `image` (intrinsics `k`) from its corners matched to the map's features
 /// ([`FeatureMatches::pose`]); `None` when the map has no features or too few matches agree
@@ -364,6 +399,7 @@ pub fn matched_pose(map: &SceneMap, image: &GrayImage, k: &Intrinsics) -> Option
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::scene_map::MapFeature;
 
     /// Blobs of random brightness on a grey ground, smooth enough to have corners at every
     /// scale; `shift` moves the content right by whole pixels.
@@ -416,5 +452,44 @@ mod tests {
         assert!(right * 10 >= matches.len() * 8, "{right} of {} matches right", matches.len());
         // The same image gives the same corners, in the same order.
         assert_eq!(detect(&a, 300), ka);
+    }
+
+    #[test]
+    fn only_corners_unlike_any_elsewhere_agree_with_a_pose() {
+        // The map's features: the image's own corners on a wall 2 m in front of the camera
+        // (focal length 100 px at 160x120, the features' scale twice the map's 50).
+        let image = texture(160, 120, 0);
+        let k = Intrinsics { fx: 100.0, fy: 100.0, cx: 80.0, cy: 60.0 };
+        let on_wall = |x: f32, y: f32| [(x - 80.0) / 50.0, (y - 60.0) / 50.0, 2.0];
+        let corners: Vec<MapFeature> = detect(&image, 300)
+            .iter()
+            .map(|c| MapFeature { point: on_wall(c.x, c.y), descriptor: c.descriptor })
+            .collect();
+        let map = |features| SceneMap {
+            points: Vec::new(),
+            intensity: Vec::new(),
+            intensity_coarse: Vec::new(),
+            detail: Vec::new(),
+            focal_px: 50.0,
+            keyframes: Vec::new(),
+            wrong_pose_correlation: None,
+            features,
+            views: Default::default(),
+        };
+        let at = WorldToCamera::default();
+        let aside =
+            WorldToCamera { translation: Vector3::new(0.3, 0.0, 0.0), ..WorldToCamera::default() };
+        let unique = FeatureMatches::new(&map(corners.clone()), &image, &k);
+        assert!(unique.agreeing(&at) > 100, "{} agree", unique.agreeing(&at));
+        assert!(unique.agreeing(&aside) < 5, "{} agree aside", unique.agreeing(&aside));
+        // The same wall again 1 m along (a row of equal shelves): each corner matches one of
+        // the two copies as well as the other, so none vouches for either pose.
+        let copies = corners.iter().map(|f| MapFeature {
+            point: [f.point[0] + 1.0, f.point[1], f.point[2]],
+            descriptor: f.descriptor,
+        });
+        let repeated =
+            FeatureMatches::new(&map(corners.iter().cloned().chain(copies).collect()), &image, &k);
+        assert_eq!(repeated.agreeing(&at), 0);
     }
 }
