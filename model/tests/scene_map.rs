@@ -18,7 +18,7 @@ use ofvl_model::pose::metrics::pose_error;
 use ofvl_model::pose::{CameraPose, NotLocalizedReason, Verdict, WorldToCamera};
 use ofvl_model::scene_map::{
     Alignment, AlignmentOptions, FeatureMatches, GrayImage, LazyViews, MapOptions, Query, SceneMap,
-    Support, align, matched_pose, relocalize, wrong_pose_correlation,
+    Support, align, relocalize, wrong_pose_correlation,
 };
 use ofvl_model::synth::{SynthConfig, write_dataset};
 use tempfile::TempDir;
@@ -336,7 +336,7 @@ fn a_frame_whose_views_no_start_reaches_is_found_from_the_maps_features() {
 
     // A map without features gives no matched pose.
     let plain = SceneMap { features: Vec::new(), ..map.clone() };
-    assert!(matched_pose(&plain, &image, &frame.intrinsics).is_none());
+    assert!(FeatureMatches::new(&plain, &image, &frame.intrinsics).pose().is_none());
 }
 
 /// The network's output for `frame` as if it were exact: its ground-truth coordinates, with

@@ -118,6 +118,13 @@ impl AlignmentOptions {
             ..self.clone()
         }
     }
+
+    /// Whether two poses are different answers: farther apart than `distinct_m` or turned
+    /// by more than `distinct_deg`.
+    pub(super) fn distinct(&self, a: &WorldToCamera, b: &WorldToCamera) -> bool {
+        let difference = a.difference(b);
+        difference.translation_m > self.distinct_m || difference.rotation_deg > self.distinct_deg
+    }
 }
 
 /// An aligned pose and how well the map agrees with the image there.
@@ -566,7 +573,7 @@ pub struct Support<'a> {
     /// [`AlignmentOptions::min_correlation_hypothesis`] near any of them.
     pub hypotheses: &'a [WorldToCamera],
     /// The pose of the query's corners matched to the map's features
-    /// ([`super::matched_pose`]): evidence of the image's own, independent of the network,
+    /// ([`super::FeatureMatches::pose`]): evidence of the image's own, independent of the network,
     /// as strong as one of its hypotheses ([`AlignmentOptions::min_correlation_hypothesis`]
     /// near it); [`relocalize`] descends from it first.
     pub matched: Option<&'a WorldToCamera>,
@@ -858,7 +865,7 @@ fn answer(aligned: &[Alignment], options: &AlignmentOptions) -> Option<Alignment
         .filter(|a| a.passes() && a.correlation >= options.rival_ratio * best.correlation)
         .collect();
     let rival = contenders.iter().find_map(|other| {
-        distinct(other, best, options).then(|| Rival {
+        options.distinct(&other.pose, &best.pose).then(|| Rival {
             correlation: other.correlation,
             distance_m: other.pose.difference(&best.pose).translation_m,
         })
@@ -867,13 +874,6 @@ fn answer(aligned: &[Alignment], options: &AlignmentOptions) -> Option<Alignment
         Some(chosen) => Some(Alignment { rival: None, ..*chosen }),
         None => Some(Alignment { rival, ..*best }),
     }
-}
-
-/// Whether two aligned poses are different answers ([`AlignmentOptions::distinct_m`],
-/// [`AlignmentOptions::distinct_deg`]).
-fn distinct(a: &Alignment, b: &Alignment, options: &AlignmentOptions) -> bool {
-    let difference = a.pose.difference(&b.pose);
-    difference.translation_m > options.distinct_m || difference.rotation_deg > options.distinct_deg
 }
 
 /// Of poses that match the image about equally well, the one (the best match of those near
@@ -892,7 +892,7 @@ fn singled_out<'a>(
         .filter(|chosen| {
             agreeing(chosen) >= MIN_AGREEING
                 && contenders.iter().all(|other| {
-                    !distinct(other, chosen, options)
+                    !options.distinct(&other.pose, &chosen.pose)
                         || agreeing(other) * AGREEING_MARGIN <= agreeing(chosen)
                 })
         })

@@ -81,18 +81,17 @@ pub fn wrong_pose_correlation(
     options: &AlignmentOptions,
 ) -> Option<f64> {
     let query = Query::new(map, image, k, options)?;
-    let elsewhere = |pose: &WorldToCamera| {
-        let difference = pose.difference(truth);
-        difference.translation_m > options.distinct_m
-            || difference.rotation_deg > options.distinct_deg
-    };
     let landed: Vec<_> = wrong_starts(map, truth)
         .par_iter()
         .filter_map(|start| rough_descent(map, &query, start, options))
         .filter(|a| a.points >= options.min_points_far)
         .collect();
     (!landed.is_empty()).then(|| {
-        landed.iter().filter(|a| elsewhere(&a.pose)).map(|a| a.correlation).fold(-1.0, f64::max)
+        landed
+            .iter()
+            .filter(|a| options.distinct(&a.pose, truth))
+            .map(|a| a.correlation)
+            .fold(-1.0, f64::max)
     })
 }
 

@@ -389,13 +389,6 @@ const DISTINCTIVE_RATIO: f64 = 0.8;
 /// Features farther than this (metres) from a match's feature are elsewhere.
 const ELSEWHERE_M: f32 = 0.1;
 
-/// The pose of `image` (intrinsics `k`) from its corners matched to the map's features
-/// ([`FeatureMatches::pose`]); `None` when the map has no features or too few matches agree
-/// on a pose.
-pub fn matched_pose(map: &SceneMap, image: &GrayImage, k: &Intrinsics) -> Option<WorldToCamera> {
-    FeatureMatches::new(map, image, k).pose()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

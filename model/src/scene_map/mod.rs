@@ -29,7 +29,7 @@ use rayon::prelude::*;
 
 pub use align::{Alignment, AlignmentOptions, Query, Support, align, relocalize};
 pub use calibration::wrong_pose_correlation;
-pub use features::{Descriptor, FeatureMatches, matched_pose};
+pub use features::{Descriptor, FeatureMatches};
 pub use gray::GrayImage;
 
 use crate::Error;
