@@ -17,7 +17,7 @@ use nalgebra::{Point3, Vector3};
 use rayon::prelude::*;
 
 use super::align::resized;
-use super::{GrayImage, SceneMap};
+use super::{GrayImage, MapFeature, SceneMap};
 use crate::camera::Intrinsics;
 use crate::pose::{Correspondences, RansacOptions, WorldToCamera, solve_pose};
 
@@ -248,25 +248,25 @@ pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
     a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum()
 }
 
-/// For each keypoint, the index of the nearest of `candidates` by Hamming distance, where
-/// that distance is at most `max_distance`: (keypoint index, candidate index) pairs.
-pub fn nearest_matches(
-    keypoints: &[Keypoint],
-    candidates: &[Descriptor],
-    max_distance: u32,
-) -> Vec<(usize, usize)> {
-    keypoints
-        .par_iter()
-        .enumerate()
-        .filter_map(|(i, keypoint)| {
-            let (distance, j) = candidates
-                .iter()
-                .enumerate()
-                .map(|(j, candidate)| (hamming(&keypoint.descriptor, candidate), j))
-                .min()?;
-            (distance <= max_distance).then_some((i, j))
-        })
-        .collect()
+/// A query corner's match among the map's `features`: the nearest by Hamming distance (ties
+/// by index) as (distance, index), and whether it is distinctive, nearer than
+/// [`DISTINCTIVE_RATIO`] times any feature elsewhere (farther than [`ELSEWHERE_M`]). `None`
+/// when there are no features. `descriptors` are the features' own, contiguous for the one
+/// pass that reads them all.
+fn nearest_feature(
+    descriptor: &Descriptor,
+    descriptors: &[Descriptor],
+    features: &[MapFeature],
+) -> Option<(u32, usize, bool)> {
+    // One pass over the descriptors; the rest runs over their distances.
+    let distances: Vec<u32> = descriptors.iter().map(|d| hamming(descriptor, d)).collect();
+    let (distance, matched) = distances.iter().copied().zip(0..).min()?;
+    let at = Vector3::from(features[matched].point);
+    let nearly_as_near = |d: u32| f64::from(distance) >= DISTINCTIVE_RATIO * f64::from(d);
+    let elsewhere = |f: &MapFeature| (Vector3::from(f.point) - at).norm() > ELSEWHERE_M;
+    let distinctive =
+        !distances.iter().zip(features).any(|(&d, f)| nearly_as_near(d) && elsewhere(f));
+    Some((distance, matched, distinctive))
 }
 
 /// Corners a query is described by (at the map's feature scale).
@@ -312,29 +312,23 @@ impl FeatureMatches {
         };
         let keypoints = detect(&image, QUERY_FEATURES);
         let descriptors: Vec<Descriptor> = map.features.iter().map(|f| f.descriptor).collect();
-        let matches = nearest_matches(&keypoints, &descriptors, MAX_MATCH_DISTANCE);
-        let distinctive = matches
+        // (corner, feature, distinctive) for each corner whose nearest feature is near enough.
+        let matches: Vec<(usize, usize, bool)> = keypoints
             .par_iter()
-            .map(|&(i, j)| {
-                let query = &keypoints[i].descriptor;
-                let at = Vector3::from(map.features[j].point);
-                let elsewhere = map
-                    .features
-                    .iter()
-                    .filter(|f| (Vector3::from(f.point) - at).norm() > ELSEWHERE_M)
-                    .map(|f| hamming(query, &f.descriptor))
-                    .min();
-                let nearest = f64::from(hamming(query, &descriptors[j]));
-                elsewhere.is_none_or(|d| nearest < DISTINCTIVE_RATIO * f64::from(d))
+            .enumerate()
+            .filter_map(|(i, keypoint)| {
+                let (distance, j, distinctive) =
+                    nearest_feature(&keypoint.descriptor, &descriptors, &map.features)?;
+                (distance <= MAX_MATCH_DISTANCE).then_some((i, j, distinctive))
             })
             .collect();
         FeatureMatches {
-            distinctive,
+            distinctive: matches.iter().map(|&(.., distinctive)| distinctive).collect(),
             pixels: matches
                 .iter()
-                .map(|&(i, _)| [f64::from(keypoints[i].x), f64::from(keypoints[i].y)])
+                .map(|&(i, ..)| [f64::from(keypoints[i].x), f64::from(keypoints[i].y)])
                 .collect(),
-            points: matches.iter().map(|&(_, j)| map.features[j].point.map(f64::from)).collect(),
+            points: matches.iter().map(|&(_, j, _)| map.features[j].point.map(f64::from)).collect(),
             k,
         }
     }
@@ -392,7 +386,6 @@ const ELSEWHERE_M: f32 = 0.1;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::scene_map::MapFeature;
 
     /// Blobs of random brightness on a grey ground, smooth enough to have corners at every
     /// scale; `shift` moves the content right by whole pixels.
@@ -418,6 +411,61 @@ mod tests {
         GrayImage { width, height, data }
     }
 
+    /// Lowe's test as the ratio of the match's distance to the nearest feature's elsewhere.
+    fn distinctive_by_nearest_elsewhere(features: &[MapFeature], descriptor: &Descriptor) -> bool {
+        let (distance, matched) = features
+            .iter()
+            .enumerate()
+            .map(|(j, f)| (hamming(descriptor, &f.descriptor), j))
+            .min()
+            .unwrap();
+        let at = Vector3::from(features[matched].point);
+        features
+            .iter()
+            .filter(|f| (Vector3::from(f.point) - at).norm() > ELSEWHERE_M)
+            .map(|f| hamming(descriptor, &f.descriptor))
+            .min()
+            .is_none_or(|d| f64::from(distance) < DISTINCTIVE_RATIO * f64::from(d))
+    }
+
+    #[test]
+    fn a_corner_is_distinctive_when_no_feature_elsewhere_is_nearly_as_near() {
+        let mut state = 11u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state >> 11
+        };
+        // Places seen by up to 30 frames each: near copies of one descriptor per place.
+        let mut features = Vec::new();
+        for place in 0..40 {
+            let base: Descriptor = [next(), next(), next(), next()];
+            for _ in 0..next() % 30 {
+                let mut descriptor = base;
+                descriptor[(next() % 4) as usize] ^= 1 << (next() % 64);
+                features.push(MapFeature { point: [place as f32, 0.0, 0.0], descriptor });
+            }
+        }
+        let descriptors: Vec<Descriptor> = features.iter().map(|f| f.descriptor).collect();
+        let mut distinctive = 0;
+        for (i, feature) in features.iter().enumerate().step_by(3) {
+            let mut query = feature.descriptor;
+            // Some corners halfway between two places' descriptors.
+            if i % 2 == 0 {
+                let other = &features[(i * 7 + 5) % features.len()].descriptor;
+                for (q, o) in query.iter_mut().zip(other) {
+                    *q = (*q & 0xFFFF_0000_FFFF_0000) | (o & 0x0000_FFFF_0000_FFFF);
+                }
+            }
+            let (_, _, found) = nearest_feature(&query, &descriptors, &features).unwrap();
+            let expected = distinctive_by_nearest_elsewhere(&features, &query);
+            assert_eq!(found, expected, "corner {i}");
+            distinctive += usize::from(expected);
+        }
+        // Both answers occur.
+        assert!(distinctive > 0 && distinctive < features.len() / 3, "{distinctive} distinctive");
+        assert_eq!(nearest_feature(&descriptors[0], &[], &[]), None);
+    }
+
     #[test]
     fn a_run_of_nine_wraps_around_the_circle() {
         assert!(has_run_of_nine(0b1_1111_1111));
@@ -433,7 +481,18 @@ mod tests {
         assert!(ka.len() > 100, "{} corners", ka.len());
         assert!(ka.len() <= 300 && kb.len() <= 300);
         let descriptors: Vec<Descriptor> = kb.iter().map(|k| k.descriptor).collect();
-        let matches = nearest_matches(&ka, &descriptors, 40);
+        let features: Vec<MapFeature> = kb
+            .iter()
+            .map(|k| MapFeature { point: [k.x, k.y, 0.0], descriptor: k.descriptor })
+            .collect();
+        let matches: Vec<(usize, usize)> = ka
+            .iter()
+            .enumerate()
+            .filter_map(|(i, k)| {
+                let (distance, j, _) = nearest_feature(&k.descriptor, &descriptors, &features)?;
+                (distance <= 40).then_some((i, j))
+            })
+            .collect();
         // A match is right when its corner moved by the shift.
         let right = matches
             .iter()
