@@ -275,6 +275,11 @@ const QUERY_FEATURES: usize = 500;
 const MAX_MATCH_DISTANCE: u32 = 50;
 /// Fewest RANSAC inliers for a matched pose to be a start.
 const MIN_MATCHED_INLIERS: usize = 15;
+/// Most RANSAC iterations for a matched pose. A view the capture saw from elsewhere has few
+/// right matches among its 500 (15-30, 3-6 %), so that a sample of three right ones takes
+/// thousands of draws: with 2000, the best-supported pose was often metres off while the
+/// truth's matches outnumbered its inliers (docs/scene-map.md, "Features").
+const MATCHED_POSE_ITERATIONS: usize = 20_000;
 
 /// A query's corners matched to the map's features, at the scale the features were
 /// detected at (the image shrunk to it where its focal length is longer).
@@ -345,7 +350,7 @@ impl FeatureMatches {
         let options = RansacOptions {
             inlier_threshold_px: AGREEMENT_PX,
             use_uncertainties: false,
-            max_iterations: 2000,
+            max_iterations: MATCHED_POSE_ITERATIONS,
             ..RansacOptions::default()
         };
         // Degenerate matches (all on one line, say) are no pose, not an error of the query.
