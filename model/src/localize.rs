@@ -88,8 +88,8 @@ pub struct AlignmentCheck {
     /// How far the aligned camera is from the solver's pose (metres), when there was one.
     pub shift_m: Option<f64>,
     /// How many of the image's distinctive corners matched to the map's features agree with
-    /// the aligned pose ([`crate::scene_map::Alignment::agreeing`]); only where the pose came from the
-    /// search, which matches them.
+    /// the aligned pose ([`crate::scene_map::Alignment::agreeing`]); only where the pose came
+    /// from the search, which matches them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub corners_agreeing: Option<usize>,
     /// The aligned pose whatever the verdict, for the evaluation's report of how far a

@@ -573,9 +573,10 @@ pub struct Support<'a> {
     /// [`AlignmentOptions::min_correlation_hypothesis`] near any of them.
     pub hypotheses: &'a [WorldToCamera],
     /// The pose of the query's corners matched to the map's features
-    /// ([`super::FeatureMatches::pose`]): evidence of the image's own, independent of the network,
-    /// as strong as one of its hypotheses ([`AlignmentOptions::min_correlation_hypothesis`]
-    /// near it); [`relocalize`] descends from it first.
+    /// ([`super::FeatureMatches::pose`]): evidence of the image's own, independent of the
+    /// network, as strong as one of its hypotheses
+    /// ([`AlignmentOptions::min_correlation_hypothesis`] near it); [`relocalize`] descends
+    /// from it first.
     pub matched: Option<&'a WorldToCamera>,
     /// The query's corners matched to the map's features, which each aligned pose is
     /// counted against ([`Alignment::agreeing`]).
