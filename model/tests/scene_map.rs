@@ -136,6 +136,21 @@ fn a_map_survives_its_blob() {
         tensors.remove("map.feature_descriptors");
     });
     assert!(without_features.unwrap().unwrap().features.is_empty());
+    // Which points count in the verdict: stored per point; a map written before, without
+    // them, counts every point; a misshapen list is refused.
+    assert_eq!(map.detail_repeatable.len(), map.len());
+    let counted = map.detail_repeatable.iter().filter(|r| **r).count();
+    assert!(counted > map.len() / 2 && counted < map.len(), "{counted} of {} count", map.len());
+    let without_flags = rewritten(&|tensors| {
+        tensors.remove("map.detail_repeatable");
+    });
+    let old = without_flags.unwrap().unwrap();
+    assert!(old.detail_repeatable.is_empty() && (0..old.len()).all(|i| old.counts_in_verdict(i)));
+    let misshapen_flags = rewritten(&|tensors| {
+        let flags = Tensor::zeros(map.len() + 1, DType::U8, &Device::Cpu).unwrap();
+        tensors.insert("map.detail_repeatable".into(), flags);
+    });
+    assert!(misshapen_flags.unwrap_err().to_string().contains("map.detail_repeatable"));
     let half_features = rewritten(&|tensors| {
         tensors.remove("map.feature_descriptors");
     });
@@ -149,6 +164,7 @@ fn a_calibration_out_of_range_is_refused() {
         intensity: vec![10],
         intensity_coarse: vec![[10, 10]],
         detail: vec![128],
+        detail_repeatable: Vec::new(),
         focal_px: 262.5,
         keyframes: vec![WorldToCamera::default()],
         wrong_pose_correlation: Some(0.3),
@@ -188,6 +204,7 @@ fn images_too_small_or_maps_too_sparse_give_no_alignment() {
         intensity: vec![10, 200, 90],
         intensity_coarse: Vec::new(),
         detail: vec![128, 200, 60],
+        detail_repeatable: Vec::new(),
         focal_px: 262.5,
         keyframes: vec![WorldToCamera::default()],
         wrong_pose_correlation: None,
@@ -497,6 +514,7 @@ fn wall_map(k: &Intrinsics, period: Option<i64>) -> SceneMap {
         intensity: Vec::new(),
         intensity_coarse: Vec::new(),
         detail: Vec::new(),
+        detail_repeatable: Vec::new(),
         focal_px: k.fx as f32,
         keyframes: Vec::new(),
         wrong_pose_correlation: None,

@@ -453,7 +453,7 @@ fn fit_brightness(pairs: &[(f64, f64)]) -> (f64, f64) {
 fn region_correlation(map: &SceneMap, detail: &GrayImage, visible: &[(usize, f32, f32)]) -> f64 {
     let (w, h) = (detail.width as f32, detail.height as f32);
     let mut regions = vec![Vec::new(); REGIONS * REGIONS];
-    for &(i, u, v) in visible {
+    for &(i, u, v) in visible.iter().filter(|(i, ..)| map.counts_in_verdict(*i)) {
         let expected = (f64::from(map.detail[i]) - 128.0) / 254.0;
         let row = ((v / h * REGIONS as f32) as usize).min(REGIONS - 1);
         let column = ((u / w * REGIONS as f32) as usize).min(REGIONS - 1);
@@ -1050,6 +1050,7 @@ mod tests {
             intensity: Vec::new(),
             intensity_coarse: Vec::new(),
             detail: Vec::new(),
+            detail_repeatable: Vec::new(),
             focal_px: 100.0,
             keyframes: Vec::new(),
             wrong_pose_correlation: wrong,

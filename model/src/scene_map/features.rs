@@ -527,6 +527,7 @@ mod tests {
             intensity: Vec::new(),
             intensity_coarse: Vec::new(),
             detail: Vec::new(),
+            detail_repeatable: Vec::new(),
             focal_px: 50.0,
             keyframes: Vec::new(),
             wrong_pose_correlation: None,

@@ -17,6 +17,7 @@ mod calibration;
 mod depth;
 mod features;
 mod gray;
+mod repeatable;
 mod views;
 
 use std::collections::{BTreeMap, HashMap};
@@ -50,6 +51,7 @@ const KEYFRAMES: &str = "map.keyframes";
 const WRONG_POSE_CORRELATION: &str = "map.wrong_pose_correlation";
 const FEATURE_POINTS: &str = "map.feature_points";
 const FEATURE_DESCRIPTORS: &str = "map.feature_descriptors";
+const REPEATABLE: &str = "map.detail_repeatable";
 
 /// How far a map's calibration of the far threshold is: `done` of its `frames` measured.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -122,6 +124,12 @@ pub struct SceneMap {
     /// it matches the image only where the pose is right to a pixel or two, so its
     /// correlation is the verdict, while the brightness itself guides the alignment.
     pub detail: Vec<u8>,
+    /// Per point: whether its detail reappears where it projects in the neighbouring
+    /// sampled training frames (`repeatable.rs`). Only those count in the verdict: a
+    /// texture finer than the map's pixels (thin lines of tiles) leaves detail that depends
+    /// on where the pixel grid falls, which no pose reproduces. Empty in maps written
+    /// before it existed; then every point counts.
+    pub detail_repeatable: Vec<bool>,
     /// Focal length (pixels) of the images the intensities were sampled from.
     pub focal_px: f32,
     /// Training camera poses, evenly spread over the capture.
@@ -174,6 +182,11 @@ impl SceneMap {
     /// twice the brightness's (sampled at half resolution).
     pub fn feature_focal_px(&self) -> f32 {
         2.0 * self.focal_px
+    }
+
+    /// Whether point `index`'s detail counts in the verdict.
+    pub fn counts_in_verdict(&self, index: usize) -> bool {
+        self.detail_repeatable.get(index).copied().unwrap_or(true)
     }
 
     fn views(&self) -> &views::ViewBank {
@@ -241,6 +254,8 @@ impl SceneMap {
             .into_iter()
             .unzip();
         depth::refine_noisy_samples(&chosen, &mut per_frame)?;
+        let repeatable: Vec<bool> =
+            repeatable::repeatable_samples(&chosen, &per_frame)?.into_iter().flatten().collect();
         let samples: Vec<Sample> = per_frame.into_iter().flatten().collect();
         let keyframe_step = frames.len().div_ceil(options.max_keyframes.max(1)).max(1);
         // Stored as f32: keep exactly what a blob will hold.
@@ -263,6 +278,7 @@ impl SceneMap {
             intensity: kept.iter().map(|&i| samples[i].intensity).collect(),
             intensity_coarse: kept.iter().map(|&i| samples[i].intensity_coarse).collect(),
             detail: kept.iter().map(|&i| samples[i].detail).collect(),
+            detail_repeatable: kept.iter().map(|&i| repeatable[i]).collect(),
             focal_px,
             keyframes,
             wrong_pose_correlation: None,
@@ -328,6 +344,10 @@ impl SceneMap {
             tensors.insert(FEATURE_POINTS.to_string(), Tensor::from_vec(points, (m, 3), device)?);
             tensors.insert(FEATURE_DESCRIPTORS.to_string(), descriptors);
         }
+        if !self.detail_repeatable.is_empty() {
+            let flags = self.detail_repeatable.iter().map(|&r| u8::from(r)).collect();
+            tensors.insert(REPEATABLE.to_string(), Tensor::from_vec(flags, n, device)?);
+        }
         Ok(tensors)
     }
 
@@ -379,6 +399,8 @@ impl SceneMap {
         let grid = (tensors.remove(POINTS_ORIGIN), tensors.remove(POINTS_STEP));
         // Optional, together: maps written before them have no features.
         let feature_parts = (tensors.remove(FEATURE_POINTS), tensors.remove(FEATURE_DESCRIPTORS));
+        // Optional: in maps written before it, every point counts in the verdict.
+        let repeatable = tensors.remove(REPEATABLE);
         let stray = tensors.keys().find(|k| k.starts_with(TENSOR_PREFIX)).cloned();
         if let Some(name) = stray {
             return Err(Error::bad_file(origin, format!("unexpected map tensor {name}")));
@@ -390,6 +412,7 @@ impl SceneMap {
                 (WRONG_POSE_CORRELATION, &wrong),
                 (FEATURE_POINTS, &feature_parts.0),
                 (FEATURE_DESCRIPTORS, &feature_parts.1),
+                (REPEATABLE, &repeatable),
                 (POINTS_ORIGIN, &grid.0),
                 (POINTS_STEP, &grid.1),
             ]
@@ -430,6 +453,16 @@ impl SceneMap {
             return Err(bad("map.focal_px must be one f32".into()));
         }
         let focal_px = focal.to_vec1::<f32>()?[0];
+        let detail_repeatable = match repeatable {
+            None => Vec::new(),
+            Some(t) if t.dims() == [n] && t.dtype() == DType::U8 => {
+                t.to_vec1::<u8>()?.into_iter().map(|flag| flag != 0).collect()
+            }
+            Some(t) => {
+                let (dtype, dims) = (t.dtype(), t.dims());
+                return Err(bad(format!("{REPEATABLE} is {dtype:?} {dims:?}, expected u8 [{n}]")));
+            }
+        };
         let wrong_pose_correlation = match wrong {
             None => None,
             Some(t) if t.dims() == [1] && t.dtype() == DType::F32 => {
@@ -473,6 +506,7 @@ impl SceneMap {
             intensity: intensity.to_vec1::<u8>()?,
             intensity_coarse,
             detail: detail.to_vec1::<u8>()?,
+            detail_repeatable,
             focal_px,
             keyframes,
             wrong_pose_correlation,
@@ -532,6 +566,7 @@ fn frame_samples(
     options: &MapOptions,
 ) -> Vec<Sample> {
     let half = gray.half();
+    // As `map_detail`, which the repeatability test computes again.
     let detail = detail_image(&half);
     let mut coarse = vec![half.pyramid_down()];
     coarse.push(coarse[0].pyramid_down());
@@ -795,6 +830,17 @@ fn to_byte(value: f32) -> u8 {
 
 fn encode_detail(detail: f32) -> u8 {
     (128.0 + 254.0 * detail).round().clamp(0.0, 255.0) as u8
+}
+
+/// A stored detail ([`encode_detail`]) as the detail again.
+fn decode_detail(byte: u8) -> f32 {
+    (f32::from(byte) - 128.0) / 254.0
+}
+
+/// A sampled frame's detail at the map's scale (its grey image halved): what the map's
+/// points store.
+fn map_detail(gray: &GrayImage) -> GrayImage {
+    detail_image(&gray.half())
 }
 
 /// Indices of the strongest of `candidates` (point, strength) in each voxel, the voxel
