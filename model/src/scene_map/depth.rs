@@ -5,12 +5,11 @@
 //! Samples whose estimated noise is under 3 mm ([`CLEAN_NOISE_M`]: every sample of a clean
 //! frame) never come here, so their points stay exactly where their own readings put them.
 
-use std::collections::BTreeMap;
-
 use nalgebra::{Isometry3, Matrix3, Vector3};
 use rayon::prelude::*;
 
 use super::Sample;
+use super::window::FrameWindow;
 use crate::Error;
 use crate::camera::Intrinsics;
 use crate::dataset::{DepthMap, Frame};
@@ -35,28 +34,18 @@ pub(super) fn refine_noisy_samples(
     frames: &[&Frame],
     samples: &mut [Vec<Sample>],
 ) -> Result<(), Error> {
-    let reach = NEIGHBOURS_EACH_SIDE;
-    let mut window: BTreeMap<usize, DepthMap> = BTreeMap::new();
+    let mut window = FrameWindow::new(frames.len(), NEIGHBOURS_EACH_SIDE);
     for start in (0..frames.len()).step_by(CHUNK_FRAMES) {
         let end = (start + CHUNK_FRAMES).min(frames.len());
         if !samples[start..end].iter().flatten().any(|s| s.noisy_depth.is_some()) {
             continue;
         }
-        let needed = start.saturating_sub(reach)..(end + reach).min(frames.len());
-        window.retain(|&j, _| j >= needed.start);
-        let missing: Vec<usize> = needed.filter(|j| !window.contains_key(j)).collect();
-        let loaded: Vec<DepthMap> =
-            missing.par_iter().map(|&j| frames[j].load_depth()).collect::<Result<_, _>>()?;
-        window.extend(missing.into_iter().zip(loaded));
-        let view = |j: usize| DepthView::new(frames[j], &window[&j]);
+        window.cover(start..end, |j| frames[j].load_depth())?;
+        let view = |j: usize| DepthView::new(frames[j], window.get(j));
         samples[start..end].par_iter_mut().enumerate().for_each(|(offset, frame_samples)| {
             let i = start + offset;
             let own = view(i);
-            let neighbours: Vec<DepthView> = (i.saturating_sub(reach)
-                ..(i + reach + 1).min(frames.len()))
-                .filter(|&j| j != i)
-                .map(view)
-                .collect();
+            let neighbours: Vec<DepthView> = window.neighbours(i).map(view).collect();
             for sample in frame_samples.iter_mut() {
                 let Some(noisy) = sample.noisy_depth.take() else { continue };
                 // Depths are kept as f32, as the frame's own readings are.

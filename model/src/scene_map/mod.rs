@@ -19,6 +19,7 @@ mod features;
 mod gray;
 mod repeatable;
 mod views;
+mod window;
 
 use std::collections::{BTreeMap, HashMap};
 use std::ops::ControlFlow;

@@ -6,50 +6,43 @@
 //! counts in the verdict only where its detail reappears in the sampled frames next to its
 //! own (docs/scene-map.md, "The verdict").
 
-use std::collections::BTreeMap;
-
-use nalgebra::Point3;
+use nalgebra::{Isometry3, Point3};
 use rayon::prelude::*;
 
+use super::window::FrameWindow;
 use super::{GrayImage, Sample, decode_detail, map_detail, on_point_grid};
 use crate::Error;
+use crate::camera::Intrinsics;
 use crate::dataset::Frame;
 
 /// Sampled frames on each side of a sample's own whose detail it is compared with.
 const NEIGHBOURS_EACH_SIDE: usize = 4;
 
-/// Frames whose samples are judged together (in parallel), their window of detail images
+/// Frames whose samples are judged together (in parallel), the window of detail images
 /// moved on between chunks.
 const CHUNK_FRAMES: usize = 32;
 
 /// For each sample of `samples` (one list per frame of `frames`, in capture order), whether
 /// its detail reappears in the neighbouring frames ([`reappears`]). The frames' detail
-/// images are computed again, a chunk and its neighbours at a time in a window that slides
-/// along the capture, so memory stays bounded on long captures.
+/// images are computed again, a chunk and its neighbours at a time ([`FrameWindow`]), so
+/// memory stays bounded on long captures.
 pub(super) fn repeatable_samples(
     frames: &[&Frame],
     samples: &[Vec<Sample>],
 ) -> Result<Vec<Vec<bool>>, Error> {
-    let reach = NEIGHBOURS_EACH_SIDE;
-    let mut window: BTreeMap<usize, GrayImage> = BTreeMap::new();
+    let mut window = FrameWindow::new(frames.len(), NEIGHBOURS_EACH_SIDE);
     let mut flags = Vec::with_capacity(samples.len());
     for start in (0..frames.len()).step_by(CHUNK_FRAMES) {
         let end = (start + CHUNK_FRAMES).min(frames.len());
-        let needed = start.saturating_sub(reach)..(end + reach).min(frames.len());
-        window.retain(|&j, _| j >= needed.start);
-        let missing: Vec<usize> = needed.filter(|j| !window.contains_key(j)).collect();
-        let loaded: Vec<GrayImage> = missing
-            .par_iter()
-            .map(|&j| Ok(map_detail(&GrayImage::from_rgb(&frames[j].load_color()?))))
-            .collect::<Result<_, Error>>()?;
-        window.extend(missing.into_iter().zip(loaded));
+        window.cover(start..end, |j| {
+            Ok(map_detail(&GrayImage::from_rgb(&frames[j].load_color()?)))
+        })?;
         let chunk: Vec<Vec<bool>> = (start..end)
             .into_par_iter()
             .map(|i| {
-                let neighbours: Vec<(&Frame, &GrayImage)> = (i.saturating_sub(reach)
-                    ..(i + reach + 1).min(frames.len()))
-                    .filter(|&j| j != i)
-                    .map(|j| (frames[j], &window[&j]))
+                let neighbours: Vec<Neighbour> = window
+                    .neighbours(i)
+                    .map(|j| Neighbour::new(frames[j], window.get(j)))
                     .collect();
                 samples[i].iter().map(|sample| reappears(sample, &neighbours)).collect()
             })
@@ -59,17 +52,30 @@ pub(super) fn repeatable_samples(
     Ok(flags)
 }
 
+/// A neighbouring frame's camera and its detail image at the map's scale.
+struct Neighbour<'a> {
+    world_to_camera: Isometry3<f64>,
+    intrinsics: Intrinsics,
+    detail: &'a GrayImage,
+}
+
+impl<'a> Neighbour<'a> {
+    fn new(frame: &Frame, detail: &'a GrayImage) -> Neighbour<'a> {
+        Neighbour { world_to_camera: frame.pose.inverse(), intrinsics: frame.intrinsics, detail }
+    }
+}
+
 /// Whether `sample`'s detail reappears where its point (as the map stores it) projects in
 /// the `neighbours` (frames with their detail images at the map's scale): in at least two
 /// thirds of those it lands in, the detail there within half its own (and 0.01) of it. A
 /// point seen in fewer than two of them counts.
-fn reappears(sample: &Sample, neighbours: &[(&Frame, &GrayImage)]) -> bool {
+fn reappears(sample: &Sample, neighbours: &[Neighbour]) -> bool {
     let own = decode_detail(sample.detail);
     let tolerance = 0.5 * own.abs() + 0.01;
     let world = Point3::from(sample.point.map(on_point_grid)).cast::<f64>();
     let (mut seen, mut agree) = (0, 0);
-    for (frame, detail) in neighbours {
-        let Some(pixel) = frame.intrinsics.project(&(frame.pose.inverse() * world)) else {
+    for Neighbour { world_to_camera, intrinsics, detail } in neighbours {
+        let Some(pixel) = intrinsics.project(&(world_to_camera * world)) else {
             continue;
         };
         // Full-resolution pixel centres at whole numbers; half-resolution pixel x at 2x + 0.5.
@@ -87,10 +93,7 @@ fn reappears(sample: &Sample, neighbours: &[(&Frame, &GrayImage)]) -> bool {
 
 #[cfg(test)]
 mod tests {
-    use nalgebra::Isometry3;
-
     use super::*;
-    use crate::camera::Intrinsics;
     use crate::scene_map::encode_detail;
 
     const K: Intrinsics = Intrinsics { fx: 260.0, fy: 260.0, cx: 159.5, cy: 119.5 };
@@ -120,13 +123,25 @@ mod tests {
         (frame, map_detail(&GrayImage { width, height, data }))
     }
 
+    /// A map sample at `point` with `detail`.
+    fn sample_at(point: [f32; 3], detail: f32) -> Sample {
+        Sample {
+            point,
+            intensity: 0,
+            intensity_coarse: [0; 2],
+            detail: encode_detail(detail),
+            gradient: 1.0,
+            noisy_depth: None,
+        }
+    }
+
     /// The share of the strongest-detail points of the first view whose detail reappears
     /// in views 1-4 cm to either side.
     fn share_repeatable(period_m: f64) -> f64 {
         let (own, detail) = view(0.0, period_m);
         let views: Vec<(Frame, GrayImage)> =
             [-0.04, -0.03, -0.02, -0.01, 0.01, 0.02, 0.03, 0.04].map(|x| view(x, period_m)).into();
-        let neighbours: Vec<(&Frame, &GrayImage)> = views.iter().map(|(f, d)| (f, d)).collect();
+        let neighbours: Vec<Neighbour> = views.iter().map(|(f, d)| Neighbour::new(f, d)).collect();
         let (mut strong, mut repeatable) = (0, 0);
         for y in (10..110).step_by(10) {
             for x in 10..150 {
@@ -136,14 +151,7 @@ mod tests {
                 }
                 let pixel = (2.0 * x as f64 + 0.5, 2.0 * y as f64 + 0.5);
                 let point = own.pose * own.intrinsics.unproject(pixel.0, pixel.1, 2.0);
-                let sample = Sample {
-                    point: [point.x as f32, point.y as f32, point.z as f32],
-                    intensity: 0,
-                    intensity_coarse: [0; 2],
-                    detail: encode_detail(value),
-                    gradient: 1.0,
-                    noisy_depth: None,
-                };
+                let sample = sample_at([point.x as f32, point.y as f32, point.z as f32], value);
                 strong += 1;
                 repeatable += usize::from(reappears(&sample, &neighbours));
             }
@@ -160,15 +168,8 @@ mod tests {
         assert!(coarse > 0.75, "stripes of 12 cm: {coarse}");
         assert!(fine < 0.5, "stripes of 1.9 cm: {fine}");
         // Far from the captured frames (none of the neighbours sees it) a point counts.
-        let sample = Sample {
-            point: [0.0, 0.0, -2.0],
-            intensity: 0,
-            intensity_coarse: [0; 2],
-            detail: encode_detail(0.2),
-            gradient: 1.0,
-            noisy_depth: None,
-        };
         let (frame, detail) = view(0.0, 0.12);
-        assert!(reappears(&sample, &[(&frame, &detail)]));
+        let behind = sample_at([0.0, 0.0, -2.0], 0.2);
+        assert!(reappears(&behind, &[Neighbour::new(&frame, &detail)]));
     }
 }
