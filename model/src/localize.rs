@@ -21,7 +21,8 @@ use crate::pose::{
     RansacOptions, Verdict, WorldToCamera, ranked_hypotheses, solve_pose,
 };
 use crate::scene_map::{
-    AlignmentOptions, FeatureMatches, GrayImage, Query, SceneMap, Support, align, relocalize,
+    Alignment, AlignmentOptions, FeatureMatches, GrayImage, Query, SceneMap, Support, align,
+    relocalize,
 };
 
 /// How a frame is localized from the network's output. The RANSAC defaults suit a dense grid
@@ -303,9 +304,9 @@ pub fn solve(
 
 /// Aligns the image to the map and replaces the verdict by the map's: the aligned pose when
 /// the map's detail agrees with the image, else not localized. The alignment starts from the
-/// solver's best hypothesis; when that does not align (or there is none), from the other
-/// poses the prediction supports and the map's keyframes ([`relocalize`]). The search
-/// stops at `deadline` ([`LocalizeOptions::deadline`]).
+/// solver's best hypothesis; when that does not align (or there is none), or aligns only
+/// weakly, from the other poses the prediction supports and the map's keyframes
+/// ([`relocalize`]). The search stops at `deadline` ([`LocalizeOptions::deadline`]).
 pub fn check_with_map(
     estimate: &mut PoseEstimate,
     prediction: &CellPrediction,
@@ -327,11 +328,18 @@ pub fn check_with_map(
         .zip(query.as_ref())
         .and_then(|(start, query)| align(map, query, &start, &alignment))
         .map(|a| (a, AlignmentStart::Solver));
+    // A pass below the settle bar, alone in passing, does not end the work: a near miss can
+    // score that near the solver's pose, so the search from the other starts runs too and
+    // its poses compete with this one ([`relocalize`]).
+    let weak = |a: &Alignment| {
+        a.passes() && a.rival.is_none() && a.correlation < alignment.settle_correlation
+    };
     let aligned = match from_solver {
         // An ambiguous view stays ambiguous: searching elsewhere could find one copy alone.
         // A pose cut short by the deadline leaves no time for a search.
-        Some((a, _)) if a.passes() || a.cut_short => from_solver,
+        Some((a, _)) if (a.passes() && !weak(&a)) || a.cut_short => from_solver,
         _ => {
+            let weak_pass = from_solver.map(|(a, _)| a).filter(weak);
             let searched = match &query {
                 Some(query) => {
                     let cells = CellCorrespondences::new(prediction);
@@ -348,16 +356,31 @@ pub fn check_with_map(
                         matched: matched.as_ref(),
                         features: Some(&features),
                     };
-                    relocalize(map, query, &support, &alignment)
+                    relocalize(map, query, &support, weak_pass, &alignment)
                 }
                 None => None,
+            };
+            match weak_pass {
+                // The search's answer weighed the weak pass already.
+                Some(weak) => searched
+                    .map(|a| {
+                        let start = if a.pose == weak.pose {
+                            AlignmentStart::Solver
+                        } else {
+                            AlignmentStart::Search
+                        };
+                        (a, start)
+                    })
+                    .or(from_solver),
+                // One that passes if either does, else the better match (for the report).
+                None => [from_solver, searched.map(|a| (a, AlignmentStart::Search))]
+                    .into_iter()
+                    .flatten()
+                    .max_by(|a, b| {
+                        let by_trust = a.0.passes().cmp(&b.0.passes());
+                        by_trust.then(a.0.correlation.total_cmp(&b.0.correlation))
+                    }),
             }
-            .map(|a| (a, AlignmentStart::Search));
-            // One that passes if either does, else the better match (for the report).
-            [from_solver, searched].into_iter().flatten().max_by(|a, b| {
-                let by_trust = a.0.passes().cmp(&b.0.passes());
-                by_trust.then(a.0.correlation.total_cmp(&b.0.correlation))
-            })
         }
     };
     let budget_ms = options.time_budget_ms.unwrap_or_default();

@@ -219,7 +219,8 @@ fn images_too_small_or_maps_too_sparse_give_no_alignment() {
         let query = Query::new(&map, &image, &k, &options);
         let aligned = query.as_ref().and_then(|q| align(&map, q, &start, &options));
         assert!(aligned.is_none(), "{width}x{height}");
-        let found = query.as_ref().and_then(|q| relocalize(&map, q, &Support::default(), &options));
+        let found =
+            query.as_ref().and_then(|q| relocalize(&map, q, &Support::default(), None, &options));
         assert!(found.is_none(), "{width}x{height}");
     }
 }
@@ -274,7 +275,7 @@ fn a_frame_is_found_from_the_keyframes_alone() {
     let image = GrayImage::from_rgb(&frame.load_color().unwrap());
     let options = AlignmentOptions::default();
     let query = Query::new(&map, &image, &frame.intrinsics, &options).unwrap();
-    let found = relocalize(&map, &query, &Support::default(), &options).unwrap();
+    let found = relocalize(&map, &query, &Support::default(), None, &options).unwrap();
     let error = pose_error(&camera_to_world(&found.pose), &frame.pose);
     assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
 }
@@ -305,11 +306,11 @@ fn a_frame_that_no_keyframe_looks_like_is_found_from_the_maps_views() {
     let error = |a: &Alignment| pose_error(&camera_to_world(&a.pose), &frame.pose);
 
     let keyframes_only = AlignmentOptions { retrieved_views: 0, ..options.clone() };
-    let missed = relocalize(&map, &query, &Support::default(), &keyframes_only);
+    let missed = relocalize(&map, &query, &Support::default(), None, &keyframes_only);
     assert!(missed.is_none_or(|a| error(&a).translation_m > 0.1), "{missed:?}");
     // Found from a view of the map at a keyframe's position (whether the image alone carries
     // it is the verdict's business: this frame's true pose scores 0.23).
-    let found = relocalize(&map, &query, &Support::default(), &options).unwrap();
+    let found = relocalize(&map, &query, &Support::default(), None, &options).unwrap();
     let error = error(&found);
     assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
 }
@@ -326,7 +327,7 @@ fn a_frame_whose_views_no_start_reaches_is_found_from_the_maps_features() {
     let options = AlignmentOptions { retrieved_views: 0, ..AlignmentOptions::default() };
     let query = Query::new(&map, &image, &frame.intrinsics, &options).unwrap();
     let error = |pose: &WorldToCamera| pose_error(&camera_to_world(pose), &frame.pose);
-    let missed = relocalize(&map, &query, &Support::default(), &options);
+    let missed = relocalize(&map, &query, &Support::default(), None, &options);
     assert!(missed.is_none_or(|a| error(&a.pose).translation_m > 0.1), "{missed:?}");
 
     // The frame's corners matched to the map's (the map samples every 2nd frame, not this
@@ -336,7 +337,7 @@ fn a_frame_whose_views_no_start_reaches_is_found_from_the_maps_features() {
     assert!(error(&matched).translation_m < 0.05, "{:?}", error(&matched));
     let support =
         Support { matched: Some(&matched), features: Some(&features), ..Support::default() };
-    let found = relocalize(&map, &query, &support, &options).unwrap();
+    let found = relocalize(&map, &query, &support, None, &options).unwrap();
     let found_error = error(&found.pose);
     assert!(found_error.translation_m < 0.01 && found_error.rotation_deg < 0.5, "{found_error:?}");
     // Near the matched pose, the hypotheses' threshold applies.
@@ -554,7 +555,7 @@ fn a_view_of_wallpaper_that_repeats_is_ambiguous() {
         let map = wall_map(&k, period);
         let image = GrayImage::from_rgb(&wall_view(0.2, &k, period));
         let query = Query::new(&map, &image, &k, &options).unwrap();
-        relocalize(&map, &query, support, &options).unwrap()
+        relocalize(&map, &query, support, None, &options).unwrap()
     };
 
     // A wall that never repeats: the pose is found and trusted (one plane seen head-on
@@ -577,6 +578,55 @@ fn a_view_of_wallpaper_that_repeats_is_ambiguous() {
         assert!(periods > 0.5 && (periods - periods.round()).abs() < 0.1, "{rival:?}");
         assert!(!repeating.trusted());
     }
+}
+
+#[test]
+fn a_weak_pass_near_the_solvers_pose_competes_with_the_search() {
+    let k = Intrinsics { fx: 262.0, fy: 262.0, cx: 159.5, cy: 119.5 };
+    let options = AlignmentOptions::default();
+    let map = wall_map(&k, None);
+    let image = GrayImage::from_rgb(&wall_view(0.2, &k, None));
+    let query = Query::new(&map, &image, &k, &options).unwrap();
+    let at = |x: f64| WorldToCamera::from_camera_to_world(&Isometry3::translation(x, 0.0, 0.0));
+    let truth = at(0.2);
+    // What the solver's descents passed at: a pose just over the threshold near the
+    // solver's, below the settle bar.
+    let weak_at = |pose: WorldToCamera| Alignment {
+        pose,
+        correlation: 0.26,
+        required: 0.25,
+        points: 20_000,
+        agreeing: None,
+        required_points: 1000,
+        near_solver: true,
+        rival: None,
+        cut_short: false,
+    };
+    let error =
+        |found: &Alignment| pose_error(&camera_to_world(&found.pose), &camera_to_world(&truth));
+
+    // A near miss 30 cm along the wall, the network's other hypothesis near the truth:
+    // the search's pose matches far better and is the answer.
+    let solver = at(0.5);
+    let hypothesis =
+        WorldToCamera::from_camera_to_world(&perturbed(&camera_to_world(&truth), 0.05, 1.0));
+    let support = Support {
+        solver: Some(&solver),
+        hypotheses: std::slice::from_ref(&hypothesis),
+        ..Support::default()
+    };
+    let found = relocalize(&map, &query, &support, Some(weak_at(solver)), &options).unwrap();
+    assert!(found.trusted() && found.correlation > 0.5, "{found:?}");
+    assert!(error(&found).translation_m < 0.04, "{:?}", error(&found));
+
+    // A weak pass at the truth with no other start (no hypotheses, keyframes, views or
+    // features): still the answer.
+    let alone = Support { solver: Some(&truth), ..Support::default() };
+    let no_views = AlignmentOptions { retrieved_views: 0, ..options.clone() };
+    let found = relocalize(&map, &query, &alone, Some(weak_at(truth)), &no_views).unwrap();
+    assert!(found.trusted(), "{found:?}");
+    assert!(error(&found).translation_m < 0.04, "{:?}", error(&found));
+    assert!(relocalize(&map, &query, &alone, None, &no_views).is_none());
 }
 
 #[test]

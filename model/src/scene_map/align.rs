@@ -631,11 +631,16 @@ pub fn align(
 /// there and on the next finer level, and full descents start from the best of those (as
 /// many as [`AlignmentOptions::starts`]); then from the views of the map most like the query
 /// ([`AlignmentOptions::retrieved_views`]), climbed, searched and ranked the same way. For
-/// a query whose solver pose does not align; `None` when no start sees enough of the map.
+/// a query whose solver pose does not align, or aligns only weakly: `weak` is a pose that
+/// [`align`] brought to pass below [`AlignmentOptions::settle_correlation`], where a near
+/// miss passes as a right pose does (base room c3: 32 cm off at 0.26 near the solver's
+/// pose, where the search finds the truth at 0.84); it competes with the search's poses.
+/// `None` when no start sees enough of the map.
 pub fn relocalize(
     map: &SceneMap,
     query: &Query,
     support: &Support<'_>,
+    weak: Option<Alignment>,
     options: &AlignmentOptions,
 ) -> Option<Alignment> {
     let (coarsest, level) = query.coarsest();
@@ -647,14 +652,14 @@ pub fn relocalize(
     // off, full descents ended 5-36 cm away; from the level below, within 4 mm). Then, for
     // a matched pose decimetres off, one full descent from the best turn around it, before
     // any other start.
-    let polished: Vec<Alignment> = support
-        .matched
-        .iter()
-        .filter_map(|pose| {
-            let mut alignment =
-                descend_below(map, query, **pose, coarsest.saturating_sub(1), options)?;
+    let polished: Vec<Alignment> = weak
+        .into_iter()
+        .chain(support.matched.iter().filter_map(|pose| {
+            descend_below(map, query, **pose, coarsest.saturating_sub(1), options)
+        }))
+        .map(|mut alignment| {
             support.judge(&mut alignment, options);
-            Some(alignment)
+            alignment
         })
         .collect();
     let from_features: Vec<WorldToCamera> = support
