@@ -158,6 +158,28 @@ fn a_map_survives_its_blob() {
 }
 
 #[test]
+fn a_map_keeps_fewer_features_to_fit_its_bytes() {
+    let (_dir, scenes) = rooms();
+    let frames = train_frames(&scenes[0]);
+    let full = SceneMap::build(&frames, &uncalibrated()).unwrap();
+    let bytes = full.stored_bytes().unwrap();
+    assert!(bytes <= MapOptions::default().max_bytes, "{bytes} bytes");
+    // Room for half the features: the points stay, every other feature goes.
+    let budget = bytes - full.features.len() / 2 * 44;
+    let cut =
+        SceneMap::build(&frames, &MapOptions { max_bytes: budget, ..uncalibrated() }).unwrap();
+    assert!(cut.stored_bytes().unwrap() <= budget);
+    assert_eq!(cut.points, full.points);
+    let kept = cut.features.len();
+    assert!(kept > 0 && kept <= full.features.len() / 2, "{kept} of {}", full.features.len());
+
+    // A shipped scene's own tensors and the fullest map fit in 2 MB.
+    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/../models/base/scenes/room-a0.safetensors");
+    let scene_bytes = std::fs::metadata(shipped).unwrap().len() as usize;
+    assert!(scene_bytes + MapOptions::default().max_bytes <= 2_000_000, "{scene_bytes}");
+}
+
+#[test]
 fn a_calibration_out_of_range_is_refused() {
     let map = SceneMap {
         points: vec![[0.0, 0.0, 2.0]],

@@ -71,7 +71,8 @@ pub struct MapOptions {
     pub min_gradient: f32,
     /// One point per voxel of this size (metres), the one of strongest gradient.
     pub voxel_m: f32,
-    /// Most points kept; above it the voxel grows until the map fits (1.3 MB at 100 000).
+    /// Most points kept; above it the voxel grows until the map fits (1.1 MB at 100 000,
+    /// 11 bytes a point; 1.7 MB where a map spans more than 16 m and they are stored as f32).
     pub max_points: usize,
     /// Most training camera poses kept (evenly spread) as starts for a search when the
     /// solver's pose does not align.
@@ -92,6 +93,11 @@ pub struct MapOptions {
     /// corner seen from several sides keeps a descriptor for each, which is what a query
     /// from another side matches (docs/scene-map.md, "Features").
     pub max_features: usize,
+    /// Most bytes the map adds to a scene blob: the features are cut (more frames between
+    /// those kept) to what the rest of the map leaves. With the 234 KB of a default-preset
+    /// scene's tensors the blob stays under 2 MB, where 100 000 points and 16 000 features
+    /// would come to 2.05 MB.
+    pub max_bytes: usize,
 }
 
 impl Default for MapOptions {
@@ -106,6 +112,7 @@ impl Default for MapOptions {
             calibration_frames: 24,
             features_per_frame: 500,
             max_features: 16_000,
+            max_bytes: 1_750_000,
         }
     }
 }
@@ -283,9 +290,10 @@ impl SceneMap {
             focal_px,
             keyframes,
             wrong_pose_correlation: None,
-            features: features_of_spaced_frames(features, options.max_features),
+            features: Vec::new(),
             views: LazyViews::default(),
         };
+        map.features = features_of_spaced_frames(features, map.features_that_fit(options)?);
         let calibration = calibration_frames(frames, options);
         if !calibration.is_empty() {
             // The service's options: the verdict that the threshold is for.
@@ -350,6 +358,22 @@ impl SceneMap {
             tensors.insert(REPEATABLE.to_string(), Tensor::from_vec(flags, n, device)?);
         }
         Ok(tensors)
+    }
+
+    /// Bytes the map adds to a scene blob, its entries in the blob's header included.
+    pub fn stored_bytes(&self) -> Result<usize, Error> {
+        let tensors = self.tensors()?;
+        let bytes = safetensors::serialize(tensors.iter().map(|(n, t)| (n.as_str(), t)), None)
+            .map_err(|e| Error::InvalidInput(format!("map tensors: {e}")))?;
+        Ok(bytes.len())
+    }
+
+    /// How many features fit in [`MapOptions::max_bytes`] beside the rest of this map (and
+    /// the calibration's measurement, stored later), at most [`MapOptions::max_features`].
+    fn features_that_fit(&self, options: &MapOptions) -> Result<usize, Error> {
+        let rest = self.stored_bytes()? + FEATURES_HEADER_BYTES;
+        let room = options.max_bytes.saturating_sub(rest) / FEATURE_BYTES;
+        Ok(room.min(options.max_features))
     }
 
     /// The points as blob tensors: whole steps of [`POINT_STEP_M`] from a whole-metre origin
@@ -664,6 +688,11 @@ fn frame_samples(
     }
     samples
 }
+
+/// Bytes a feature takes in a blob: its point (3 x f32) and descriptor.
+const FEATURE_BYTES: usize = 12 + DESCRIPTOR_BYTES;
+/// Header bytes of the features' two tensors and the calibration's one, with room to spare.
+const FEATURES_HEADER_BYTES: usize = 512;
 
 /// The grid a map's points lie on (metres, a power of two: 0.24 mm); i16 steps of it
 /// reach 8 m either way from a whole-metre origin.
