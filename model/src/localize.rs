@@ -89,8 +89,8 @@ pub struct AlignmentCheck {
     /// How far the aligned camera is from the solver's pose (metres), when there was one.
     pub shift_m: Option<f64>,
     /// How many of the image's distinctive corners matched to the map's features agree with
-    /// the aligned pose ([`crate::scene_map::Alignment::agreeing`]); only where the pose came
-    /// from the search, which matches them.
+    /// the aligned pose ([`crate::scene_map::Alignment::agreeing`]); only where the search
+    /// ran, which matches them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub corners_agreeing: Option<usize>,
     /// The aligned pose whatever the verdict, for the evaluation's report of how far a
@@ -105,7 +105,8 @@ pub enum AlignmentStart {
     /// The solver's best hypothesis.
     Solver,
     /// The search from the other poses the network's coordinates support and from the
-    /// map's keyframes (the solver's pose did not align).
+    /// map's keyframes (the solver's pose did not align, or only weakly and the search found
+    /// a better one).
     #[serde(alias = "keyframes")]
     Search,
 }
@@ -329,17 +330,18 @@ pub fn check_with_map(
         .and_then(|(start, query)| align(map, query, &start, &alignment))
         .map(|a| (a, AlignmentStart::Solver));
     // A pass below the settle bar, alone in passing, does not end the work: a near miss can
-    // score that near the solver's pose, so the search from the other starts runs too and
-    // its poses compete with this one ([`relocalize`]).
-    let weak = |a: &Alignment| {
+    // score that, so the search from the other starts runs too and its poses compete with
+    // this one ([`relocalize`]); under a deadline it is then answered only if the search
+    // ran to the end, as any pose that did not settle.
+    let is_weak = |a: &Alignment| {
         a.passes() && a.rival.is_none() && a.correlation < alignment.settle_correlation
     };
     let aligned = match from_solver {
         // An ambiguous view stays ambiguous: searching elsewhere could find one copy alone.
         // A pose cut short by the deadline leaves no time for a search.
-        Some((a, _)) if (a.passes() && !weak(&a)) || a.cut_short => from_solver,
+        Some((a, _)) if (a.passes() && !is_weak(&a)) || a.cut_short => from_solver,
         _ => {
-            let weak_pass = from_solver.map(|(a, _)| a).filter(weak);
+            let weak_pass = from_solver.map(|(a, _)| a).filter(is_weak);
             let searched = match &query {
                 Some(query) => {
                     let cells = CellCorrespondences::new(prediction);
@@ -361,17 +363,16 @@ pub fn check_with_map(
                 None => None,
             };
             match weak_pass {
-                // The search's answer weighed the weak pass already.
-                Some(weak) => searched
-                    .map(|a| {
-                        let start = if a.pose == weak.pose {
-                            AlignmentStart::Solver
-                        } else {
-                            AlignmentStart::Search
-                        };
-                        (a, start)
-                    })
-                    .or(from_solver),
+                // The search's answer weighed the weak pass already (and is never `None`
+                // with it); a pose the search brought back beside it is still the solver's.
+                Some(weak) => searched.map(|a| {
+                    let start = if alignment.distinct(&a.pose, &weak.pose) {
+                        AlignmentStart::Search
+                    } else {
+                        AlignmentStart::Solver
+                    };
+                    (a, start)
+                }),
                 // One that passes if either does, else the better match (for the report).
                 None => [from_solver, searched.map(|a| (a, AlignmentStart::Search))]
                     .into_iter()

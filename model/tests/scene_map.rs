@@ -165,10 +165,14 @@ fn a_map_keeps_fewer_features_to_fit_its_bytes() {
     let bytes = full.stored_bytes().unwrap();
     assert!(bytes <= MapOptions::default().max_bytes, "{bytes} bytes");
     // Room for half the features: the points stay, every other feature goes.
-    let budget = bytes - full.features.len() / 2 * 44;
+    let without = SceneMap { features: Vec::new(), ..full.clone() }.stored_bytes().unwrap();
+    let per_feature = (bytes - without) / full.features.len();
+    let budget = bytes - full.features.len() / 2 * per_feature;
     let cut =
         SceneMap::build(&frames, &MapOptions { max_bytes: budget, ..uncalibrated() }).unwrap();
-    assert!(cut.stored_bytes().unwrap() <= budget);
+    // The calibration's measurement, stored after the features are chosen, fits too.
+    let calibrated = SceneMap { wrong_pose_correlation: Some(0.3), ..cut.clone() };
+    assert!(calibrated.stored_bytes().unwrap() <= budget);
     assert_eq!(cut.points, full.points);
     let kept = cut.features.len();
     assert!(kept > 0 && kept <= full.features.len() / 2, "{kept} of {}", full.features.len());

@@ -121,7 +121,7 @@ impl AlignmentOptions {
 
     /// Whether two poses are different answers: farther apart than `distinct_m` or turned
     /// by more than `distinct_deg`.
-    pub(super) fn distinct(&self, a: &WorldToCamera, b: &WorldToCamera) -> bool {
+    pub fn distinct(&self, a: &WorldToCamera, b: &WorldToCamera) -> bool {
         let difference = a.difference(b);
         difference.translation_m > self.distinct_m || difference.rotation_deg > self.distinct_deg
     }
@@ -634,7 +634,7 @@ pub fn align(
 /// a query whose solver pose does not align, or aligns only weakly: `weak` is a pose that
 /// [`align`] brought to pass below [`AlignmentOptions::settle_correlation`], where a near
 /// miss passes as a right pose does (base room c3: 32 cm off at 0.26 near the solver's
-/// pose, where the search finds the truth at 0.84); it competes with the search's poses.
+/// pose, where the search finds the truth at 0.90); it competes with the search's poses.
 /// `None` when no start sees enough of the map.
 pub fn relocalize(
     map: &SceneMap,
@@ -723,8 +723,8 @@ pub fn relocalize(
         ranked_finer(map, query, refined_views, RETRIEVED_DESCENTS, options)
     })
     .flatten();
-    // No pose of the search settles: the solver's own did not align, so the network
-    // vouches for none of them as it does for the solver's. Each is checked against every
+    // No pose of the search settles: the solver's own did not align (or only weakly), so
+    // the network vouches for none of them as it does for the solver's. Each is checked against every
     // start and beside it (base room c3: two poses 21 and 40 cm off, a copy of the view
     // along its stripes, had settled at 0.83; the look beside alone caught one of them).
     let starts = from_features.into_iter().chain(from_network).chain(from_views);

@@ -93,10 +93,11 @@ pub struct MapOptions {
     /// corner seen from several sides keeps a descriptor for each, which is what a query
     /// from another side matches (docs/scene-map.md, "Features").
     pub max_features: usize,
-    /// Most bytes the map adds to a scene blob: the features are cut (more frames between
-    /// those kept) to what the rest of the map leaves. With the 234 KB of a default-preset
-    /// scene's tensors the blob stays under 2 MB, where 100 000 points and 16 000 features
-    /// would come to 2.05 MB.
+    /// Most bytes the map adds to a scene blob, which the features are cut to (more frames
+    /// between those kept) where the rest of the map leaves too little; the points are
+    /// bounded by `max_points` alone. With the 234 KB of a default-preset scene's tensors a
+    /// blob stays under 2 MB, where 100 000 points and 16 000 features would come to
+    /// 2.05 MB.
     pub max_bytes: usize,
 }
 
