@@ -11,11 +11,12 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use ofvl_model::camera::Intrinsics;
 use ofvl_model::dataset::{Dataset, Frame, Split};
 use ofvl_model::localize::{
-    AlignmentStart, CellPrediction, LocalizeOptions, SceneModel, check_with_map, evaluate, solve,
+    AlignmentCheck, AlignmentStart, CellPrediction, LocalizeOptions, SceneModel, check_with_map,
+    evaluate, solve,
 };
 use ofvl_model::net::{InferenceNet, MultiSceneNet, NetConfig, export};
 use ofvl_model::pose::metrics::pose_error;
-use ofvl_model::pose::{CameraPose, NotLocalizedReason, Verdict, WorldToCamera};
+use ofvl_model::pose::{CameraPose, NotLocalizedReason, PoseEstimate, Verdict, WorldToCamera};
 use ofvl_model::scene_map::{
     Alignment, AlignmentOptions, FeatureMatches, GrayImage, LazyViews, MapOptions, Query, SceneMap,
     Support, align, relocalize, wrong_pose_correlation,
@@ -402,6 +403,22 @@ fn doubted_prediction(frame: &Frame) -> CellPrediction {
     }
 }
 
+/// `prediction` solved and checked against `map` with `frame`'s image `rgb`, no deadline.
+fn solve_and_check(
+    prediction: &CellPrediction,
+    map: &SceneMap,
+    rgb: &image::RgbImage,
+    frame: &Frame,
+    options: &LocalizeOptions,
+) -> (PoseEstimate, AlignmentCheck) {
+    let mut estimate = solve(prediction, options).unwrap();
+    let check =
+        check_with_map(&mut estimate, prediction, map, rgb, &frame.intrinsics, options, None)
+            .unwrap()
+            .expect("a query of enough pixels");
+    (estimate, check)
+}
+
 #[test]
 fn the_map_decides_the_verdict() {
     let (_dir, scenes) = rooms();
@@ -425,6 +442,20 @@ fn the_map_decides_the_verdict() {
     assert_eq!(estimate.verdict, Verdict::Localized, "{check:?}");
     let error = pose_error(&estimate.pose.unwrap().isometry(), &frame.pose);
     assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
+    assert_eq!((check.start, check.corners_agreeing), (AlignmentStart::Solver, None));
+
+    // With a settle bar no pose reaches, the solver's pass is weak: the search runs too (it
+    // matches the corners), finds nothing distinct from it, and the pose stays the solver's.
+    let unsettled = AlignmentOptions { settle_correlation: 1.01, ..options.alignment.clone() };
+    let weak = LocalizeOptions { alignment: unsettled, ..options.clone() };
+    let (estimate, check) = solve_and_check(&prediction, &map, &rgb, frame, &weak);
+    assert_eq!(
+        (estimate.verdict.clone(), check.start),
+        (Verdict::Localized, AlignmentStart::Solver)
+    );
+    assert!(check.corners_agreeing.is_some(), "{check:?}");
+    let weak_error = pose_error(&estimate.pose.unwrap().isometry(), &frame.pose);
+    assert!(weak_error.translation_m < 0.01 && weak_error.rotation_deg < 0.5, "{weak_error:?}");
 
     // The same coordinates with another room's image: no pose.
     let other = &train_frames(&scenes[1])[15];
@@ -470,13 +501,9 @@ fn a_pose_the_solver_missed_is_found_among_the_other_hypotheses_within_the_time_
             point[0] += 1.0;
         }
     }
-    let mut estimate = solve(&prediction, &options).unwrap();
+    let (estimate, check) = solve_and_check(&prediction, &map, &rgb, frame, &options);
     let solver = camera_to_world(&estimate.candidate.unwrap());
     assert!(pose_error(&solver, &frame.pose).translation_m > 0.5, "the solver follows the shift");
-    let check =
-        check_with_map(&mut estimate, &prediction, &map, &rgb, &frame.intrinsics, &options, None)
-            .unwrap()
-            .unwrap();
     assert_eq!(
         (estimate.verdict.clone(), check.start),
         (Verdict::Localized, AlignmentStart::Search)
