@@ -724,9 +724,10 @@ pub fn relocalize(
     })
     .flatten();
     // No pose of the search settles: the solver's own did not align (or only weakly), so
-    // the network vouches for none of them as it does for the solver's. Each is checked against every
-    // start and beside it (base room c3: two poses 21 and 40 cm off, a copy of the view
-    // along its stripes, had settled at 0.83; the look beside alone caught one of them).
+    // the network vouches for none of them as it does for the solver's. Each is checked
+    // against every start and beside it (base room c3: two poses 21 and 40 cm off, a copy
+    // of the view along its stripes, had settled at 0.83; the look beside alone caught one
+    // of them).
     let starts = from_features.into_iter().chain(from_network).chain(from_views);
     descend_from(map, query, polished, starts, support, Settle::Never, options)
 }
