@@ -454,7 +454,7 @@ fn region_correlation(map: &SceneMap, detail: &GrayImage, visible: &[(usize, f32
     let (w, h) = (detail.width as f32, detail.height as f32);
     let mut regions = vec![Vec::new(); REGIONS * REGIONS];
     for &(i, u, v) in visible.iter().filter(|(i, ..)| map.counts_in_verdict(*i)) {
-        let expected = (f64::from(map.detail[i]) - 128.0) / 254.0;
+        let expected = f64::from(map.detail_at(i));
         let row = ((v / h * REGIONS as f32) as usize).min(REGIONS - 1);
         let column = ((u / w * REGIONS as f32) as usize).min(REGIONS - 1);
         regions[row * REGIONS + column].push((f64::from(detail.bilinear(u, v)), expected));
@@ -729,6 +729,9 @@ pub fn relocalize(
     // of the view along its stripes, had settled at 0.83; the look beside alone caught one
     // of them).
     let starts = from_features.into_iter().chain(from_network).chain(from_views);
+    // A weak pass that stays the answer is looked beside again, as [`align`] did: not the
+    // same check twice, since the poses found there are judged now with the network's
+    // other hypotheses and the matched pose as support, which can make one of them pass.
     descend_from(map, query, polished, starts, support, Settle::Never, options)
 }
 
@@ -887,7 +890,7 @@ fn answer(aligned: &[Alignment], options: &AlignmentOptions) -> Option<Alignment
 /// it) that at least [`MIN_AGREEING`] of the query's distinctive matched corners agree with
 /// and every distinct one a [`AGREEING_MARGIN`]th as many at most. A copy of the view along
 /// a texture's stripes repeats the texture, not the corners of what stands in front of it
-/// (base room c3: right poses agreeing with 10-46 distinctive corners, their copies 0.1-0.4
+/// (base room c3: right poses agreeing with 8-52 distinctive corners, their copies 0.1-0.6
 /// m along with none; docs/scene-map.md).
 fn singled_out<'a>(
     contenders: &[&'a Alignment],
@@ -907,9 +910,11 @@ fn singled_out<'a>(
         .copied()
 }
 
-/// Fewest matched corners agreeing with a pose for them to single it out ([`singled_out`]):
-/// as many as a matched pose needs.
-const MIN_AGREEING: usize = 15;
+/// Fewest matched corners agreeing with a pose for them to single it out ([`singled_out`]).
+/// Fewer than a matched pose needs (15): the margin over the copy carries the evidence, and
+/// base room c3's right poses that only 8-10 corners singled out had copies with none
+/// (docs/scene-map.md).
+const MIN_AGREEING: usize = 8;
 /// How many times more matched corners agree with a pose that they single out than with
 /// any distinct pose about as good.
 const AGREEING_MARGIN: usize = 3;
@@ -1108,9 +1113,13 @@ mod tests {
         // The copy scores a little better, the corners agree with the other pose alone.
         let chosen = answer(&[agreeing(0.0, 0.8, 40), agreeing(0.3, 0.85, 1)]);
         assert_eq!((chosen.pose, chosen.rival), (at(0.0, 0.0).pose, None));
+        // A few corners are enough where the copy has almost none.
+        let few = answer(&[agreeing(0.0, 0.8, 8), agreeing(0.3, 0.85, 2)]);
+        assert_eq!((few.pose, few.rival), (at(0.0, 0.0).pose, None));
         // Too few corners, or too many on the copy too: ambiguous as before.
         for pair in [
-            [agreeing(0.0, 0.8, 12), agreeing(0.3, 0.85, 0)],
+            [agreeing(0.0, 0.8, 7), agreeing(0.3, 0.85, 0)],
+            [agreeing(0.0, 0.8, 8), agreeing(0.3, 0.85, 3)],
             [agreeing(0.0, 0.8, 40), agreeing(0.3, 0.85, 14)],
         ] {
             let ambiguous = answer(&pair);

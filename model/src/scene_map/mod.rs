@@ -193,6 +193,11 @@ impl SceneMap {
         2.0 * self.focal_px
     }
 
+    /// Point `index`'s detail, as the verdict correlates it with the image's.
+    pub fn detail_at(&self, index: usize) -> f32 {
+        decode_detail(self.detail[index])
+    }
+
     /// Whether point `index`'s detail counts in the verdict.
     pub fn counts_in_verdict(&self, index: usize) -> bool {
         self.detail_repeatable.get(index).copied().unwrap_or(true)
