@@ -31,7 +31,10 @@ pub struct AlignmentOptions {
     /// Fewest for a pose near none of the network's ([`AlignmentOptions::min_correlation_far`]):
     /// a view that shows only a corner of the map can fit a wrong pose well (base room b0:
     /// 0.79 m off at 0.80 with 1090 points, 0.33 m off at 0.77 with 1733; of 869 right
-    /// poses on the base rooms, none had fewer than 2354; docs/scene-map.md).
+    /// poses on the base rooms, none had fewer than 2354; docs/scene-map.md). Also for any
+    /// pose that scores under [`AlignmentOptions::settle_correlation`], whatever its
+    /// support: base room b1 reported a pose 10 cm off at 0.29 near the solver's with 1842
+    /// points, while the base rooms' right poses with under 2000 scored 0.73 or more.
     pub min_points_far: usize,
     /// Before the coarsest level, the start pose is turned about the camera's x and y axes
     /// on a grid of this reach and step (degrees), and the turn whose view correlates best
@@ -585,7 +588,8 @@ pub struct Support<'a> {
 
 impl Support<'_> {
     /// Sets what `alignment` needs, from the lowest of the supports near its pose: the
-    /// correlation, and for a pose near none of them, more of the map in view.
+    /// correlation, and for a pose near none of them or a weak match, more of the map in
+    /// view.
     fn judge(&self, alignment: &mut Alignment, options: &AlignmentOptions) {
         let centre = alignment.pose.centre();
         let near = |support: &WorldToCamera| (centre - support.centre()).norm() <= options.near_m;
@@ -598,6 +602,9 @@ impl Support<'_> {
         } else {
             (options.min_correlation_far, options.min_points_far.max(options.min_points))
         };
+        if alignment.correlation < options.settle_correlation {
+            alignment.required_points = alignment.required_points.max(options.min_points_far);
+        }
     }
 }
 
@@ -1132,7 +1139,7 @@ mod tests {
     }
 
     #[test]
-    fn a_pose_near_no_support_needs_more_of_the_map_in_view() {
+    fn a_pose_near_no_support_or_matching_weakly_needs_more_of_the_map_in_view() {
         let options = AlignmentOptions::default();
         let solver = at(0.0, 0.0).pose;
         let support = Support { solver: Some(&solver), ..Support::default() };
@@ -1141,10 +1148,15 @@ mod tests {
             support.judge(&mut alignment, &options);
             alignment
         };
-        // Near the solver's pose, the view of 1500 points is enough.
+        // Near the solver's pose, the view of 1500 points is enough for a good match.
         let near = judged(0.2, 1500);
         assert_eq!((near.required, near.required_points), (0.25, 1000));
         assert!(near.passes());
+        // A weak one needs as much of the map in view as a pose the image alone carries.
+        let mut weak = Alignment { points: 1500, ..at(0.2, 0.3) };
+        support.judge(&mut weak, &options);
+        assert_eq!((weak.required, weak.required_points), (0.25, 2000));
+        assert!(weak.scores_enough() && !weak.passes());
         // A metre away the image alone has to carry it: the same score and view are not.
         let far = judged(1.0, 1500);
         assert_eq!((far.required, far.required_points), (0.45, 2000));
