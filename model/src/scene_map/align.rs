@@ -595,16 +595,21 @@ impl Support<'_> {
         let near = |support: &WorldToCamera| (centre - support.centre()).norm() <= options.near_m;
         alignment.near_solver = self.solver.is_some_and(near);
         alignment.agreeing = self.features.map(|f| f.agreeing(&alignment.pose));
-        (alignment.required, alignment.required_points) = if alignment.near_solver {
-            (options.min_correlation, options.min_points)
-        } else if self.hypotheses.iter().chain(self.matched).any(near) {
-            (options.min_correlation_hypothesis, options.min_points)
+        let supported =
+            alignment.near_solver || self.hypotheses.iter().chain(self.matched).any(near);
+        alignment.required = if alignment.near_solver {
+            options.min_correlation
+        } else if supported {
+            options.min_correlation_hypothesis
         } else {
-            (options.min_correlation_far, options.min_points_far.max(options.min_points))
+            options.min_correlation_far
         };
-        if alignment.correlation < options.settle_correlation {
-            alignment.required_points = alignment.required_points.max(options.min_points_far);
-        }
+        let weak = alignment.correlation < options.settle_correlation;
+        alignment.required_points = if supported && !weak {
+            options.min_points
+        } else {
+            options.min_points_far.max(options.min_points)
+        };
     }
 }
 
@@ -1143,24 +1148,23 @@ mod tests {
         let options = AlignmentOptions::default();
         let solver = at(0.0, 0.0).pose;
         let support = Support { solver: Some(&solver), ..Support::default() };
-        let judged = |x: f64, points: usize| {
-            let mut alignment = Alignment { points, ..at(x, 0.8) };
+        let judged = |x: f64, correlation: f64, points: usize| {
+            let mut alignment = Alignment { points, ..at(x, correlation) };
             support.judge(&mut alignment, &options);
             alignment
         };
         // Near the solver's pose, the view of 1500 points is enough for a good match.
-        let near = judged(0.2, 1500);
+        let near = judged(0.2, 0.8, 1500);
         assert_eq!((near.required, near.required_points), (0.25, 1000));
         assert!(near.passes());
         // A weak one needs as much of the map in view as a pose the image alone carries.
-        let mut weak = Alignment { points: 1500, ..at(0.2, 0.3) };
-        support.judge(&mut weak, &options);
+        let weak = judged(0.2, 0.3, 1500);
         assert_eq!((weak.required, weak.required_points), (0.25, 2000));
         assert!(weak.scores_enough() && !weak.passes());
         // A metre away the image alone has to carry it: the same score and view are not.
-        let far = judged(1.0, 1500);
+        let far = judged(1.0, 0.8, 1500);
         assert_eq!((far.required, far.required_points), (0.45, 2000));
         assert!(!far.passes());
-        assert!(judged(1.0, 2500).passes());
+        assert!(judged(1.0, 0.8, 2500).passes());
     }
 }
