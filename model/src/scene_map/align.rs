@@ -642,7 +642,8 @@ pub fn align(
 /// them all are refined on the coarsest level and ranked again by how well they correlate
 /// there and on the next finer level, and full descents start from the best of those (as
 /// many as [`AlignmentOptions::starts`]); then from the views of the map most like the query
-/// ([`AlignmentOptions::retrieved_views`]), climbed, searched and ranked the same way. For
+/// ([`AlignmentOptions::retrieved_views`]), climbed, searched and ranked the same way, and
+/// from the turns of the best of those views as the search found them. For
 /// a query whose solver pose does not align, or aligns only weakly: `weak` is a pose that
 /// [`align`] brought to pass below [`AlignmentOptions::settle_correlation`], where a near
 /// miss passes as a right pose does (base room c3: 32 cm off at 0.26 near the solver's
@@ -722,17 +723,26 @@ pub fn relocalize(
             options.retrieved_views,
             &out_of_time,
         );
-        let retrieved = views
+        let turns_per_view: Vec<Vec<(f64, WorldToCamera)>> = views
             .iter()
             .take_while(|_| !query.out_of_time())
-            .flat_map(|view| search_turns(map, level, view, &search, min_points))
+            .map(|view| search_turns(map, level, view, &search, min_points))
             .collect();
+        // The best views' own turns are descended from as they are, after the ranked ones:
+        // on a floor, whose view barely changes with position, the coarsest level's
+        // refinement moved turns whose full descents land within 6 cm of the truth 0.4-2.5
+        // m away, so they lost the ranking (base room a3, docs/scene-map.md).
+        let unranked: Vec<WorldToCamera> =
+            turns_per_view.iter().take(UNRANKED_VIEWS).flatten().map(|(_, turn)| *turn).collect();
         // Climbed views that look alike on thumbnails and on the coarsest level (the same
         // wall from half a metre nearer, say) part on the next finer one: of 48 climbed
         // views, the start in the truth's basin ranked 1st-3rd there where the coarsest
         // level put it 10th-21st (docs/scene-map.md).
-        let refined_views = refine_all(retrieved, RETRIEVED_RANKED_FINER);
-        ranked_finer(map, query, refined_views, RETRIEVED_DESCENTS, options)
+        let refined_views =
+            refine_all(turns_per_view.into_iter().flatten().collect(), RETRIEVED_RANKED_FINER);
+        let mut ranked = ranked_finer(map, query, refined_views, RETRIEVED_DESCENTS, options);
+        ranked.extend(unranked);
+        ranked
     })
     .flatten();
     // No pose of the search settles: the solver's own did not align (or only weakly), so
@@ -788,6 +798,8 @@ const RETRIEVED_RANKED_FINER: usize = 24;
 
 /// Full descents [`relocalize`] starts from the views of the map most like the query.
 const RETRIEVED_DESCENTS: usize = 3;
+/// Climbed views whose turns [`relocalize`] also descends from unranked.
+const UNRANKED_VIEWS: usize = 8;
 
 /// How many turns per full descent [`relocalize`] refines on the coarsest level.
 const PRE_RANKED_PER_START: usize = 4;

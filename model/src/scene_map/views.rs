@@ -6,8 +6,8 @@
 //! to where their rendered view correlates best ([`climb`]), and become rough starts for
 //! [`super::relocalize`]; the verdict still decides.
 //!
-//! The views are built once per map, on first use: at most 120 per keyframe, 768 bytes
-//! each (3.6 MB for base room a3's 64 keyframes, 0.4-0.8 s on 2 cores).
+//! The views are built once per map, on first use: at most 144 per keyframe, 768 bytes
+//! each (5.8 MB for base room a3's 7616 views).
 
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
@@ -20,11 +20,14 @@ use crate::pose::WorldToCamera;
 const WIDTH: usize = 32;
 const HEIGHT: usize = 24;
 const FOCAL_PX: f64 = 30.0;
-/// Directions per keyframe position: yaw all the way round, pitch up and down.
+/// Directions per keyframe position: yaw all the way round, pitch up and down (down to 60
+/// deg: a camera looking at the floor, base room a3's lost frames, 35-53 deg down).
 const YAW_STEPS: usize = 24;
-const PITCHES_DEG: [f64; 5] = [-45.0, -30.0, -15.0, 0.0, 15.0];
-/// Map points projected per view (every n-th of the map, at most this many).
-const POINTS_PER_VIEW: usize = 12_000;
+const PITCHES_DEG: [f64; 6] = [-60.0, -45.0, -30.0, -15.0, 0.0, 15.0];
+/// Map points projected per view (every n-th of the map, at most this many): enough that a
+/// floor seen from above fills the thumbnail (at 12 000, a3's floor showed under
+/// [`MIN_OVERLAP`] pixels and its views were dropped).
+const POINTS_PER_VIEW: usize = 48_000;
 /// A pixel shows the surface nearest the camera: points within this factor of its nearest
 /// depth are averaged, farther ones are hidden.
 const DEPTH_SLACK: f32 = 1.1;
