@@ -60,6 +60,11 @@ pub struct AlignmentOptions {
     /// keyframes, or moved far by its descent): the image alone has to carry it (a view of
     /// one repetitive texture can fit a wrong pose at 0.4, docs/scene-map.md).
     pub min_correlation_far: f64,
+    /// The threshold for a pose that at least [`CORROBORATING_CORNERS`] of the query's
+    /// distinctive matched corners agree with, wherever it is: the corners carry it where
+    /// the brightness correlates weakly (base room b0's right poses at 0.15-0.30 with 45-63
+    /// corners agreeing, docs/scene-map.md).
+    pub min_correlation_corroborated: f64,
     /// On a calibrated map ([`SceneMap::wrong_pose_correlation`]), the far threshold is the
     /// highest correlation a wrong pose reached there plus this margin, within
     /// [`AlignmentOptions::min_correlation`]..[`AlignmentOptions::min_correlation_far`]
@@ -97,6 +102,7 @@ impl Default for AlignmentOptions {
             min_correlation: 0.25,
             min_correlation_hypothesis: 0.35,
             min_correlation_far: 0.45,
+            min_correlation_corroborated: 0.15,
             wrong_pose_margin: 0.1,
             settle_correlation: 0.45,
             near_m: 0.5,
@@ -587,9 +593,10 @@ pub struct Support<'a> {
 }
 
 impl Support<'_> {
-    /// Sets what `alignment` needs, from the lowest of the supports near its pose: the
-    /// correlation, and for a pose near none of them or a weak match, more of the map in
-    /// view.
+    /// Sets what `alignment` needs, from the lowest of the supports near its pose (or
+    /// [`AlignmentOptions::min_correlation_corroborated`] where enough matched corners agree
+    /// with it): the correlation, and for a pose near none of them or a weak match, more of
+    /// the map in view.
     fn judge(&self, alignment: &mut Alignment, options: &AlignmentOptions) {
         let centre = alignment.pose.centre();
         let near = |support: &WorldToCamera| (centre - support.centre()).norm() <= options.near_m;
@@ -597,12 +604,18 @@ impl Support<'_> {
         alignment.agreeing = self.features.map(|f| f.agreeing(&alignment.pose));
         let supported =
             alignment.near_solver || self.hypotheses.iter().chain(self.matched).any(near);
-        alignment.required = if alignment.near_solver {
+        let by_support = if alignment.near_solver {
             options.min_correlation
         } else if supported {
             options.min_correlation_hypothesis
         } else {
             options.min_correlation_far
+        };
+        let corroborated = alignment.agreeing.is_some_and(|n| n >= CORROBORATING_CORNERS);
+        alignment.required = if corroborated {
+            by_support.min(options.min_correlation_corroborated)
+        } else {
+            by_support
         };
         let weak = alignment.correlation < options.settle_correlation;
         alignment.required_points = if supported && !weak {
@@ -939,6 +952,10 @@ fn singled_out<'a>(
 /// base room c3's right poses that only 8-10 corners singled out had copies with none
 /// (docs/scene-map.md).
 const MIN_AGREEING: usize = 8;
+/// Fewest distinctive matched corners agreeing with a pose for it to need only
+/// [`AlignmentOptions::min_correlation_corroborated`]: three times as many as a matched
+/// pose needs (15), so a handful of chance agreements cannot lower the bar.
+const CORROBORATING_CORNERS: usize = 45;
 /// How many times more matched corners agree with a pose that they single out than with
 /// any distinct pose about as good.
 const AGREEING_MARGIN: usize = 3;
@@ -1178,5 +1195,37 @@ mod tests {
         assert_eq!((far.required, far.required_points), (0.45, 2000));
         assert!(!far.passes());
         assert!(judged(1.0, 0.8, 2500).passes());
+    }
+
+    #[test]
+    fn a_pose_that_many_matched_corners_agree_with_passes_on_a_weak_match() {
+        let options = AlignmentOptions::default();
+        let solver = at(0.0, 0.0).pose;
+        let far = at(1.0, 0.2);
+        let k = Intrinsics { fx: 100.0, fy: 100.0, cx: 80.0, cy: 60.0 };
+        // Corners on a grid 2 m in front of the far pose's camera (whose centre is at world
+        // x = -1).
+        let corners = |count: usize| -> Vec<[f64; 3]> {
+            (0..count)
+                .map(|i| [(i % 10) as f64 * 0.2 - 1.0, (i / 10) as f64 * 0.2 - 0.5, 2.0])
+                .map(|[x, y, z]| [x - 1.0, y, z])
+                .collect()
+        };
+        let judged = |count: usize| {
+            let features = FeatureMatches::seen_at(&far.pose, &corners(count), &k);
+            let support =
+                Support { solver: Some(&solver), features: Some(&features), ..Support::default() };
+            let mut alignment = far;
+            support.judge(&mut alignment, &options);
+            alignment
+        };
+        let corroborated = judged(CORROBORATING_CORNERS);
+        assert_eq!(corroborated.agreeing, Some(CORROBORATING_CORNERS));
+        assert_eq!(corroborated.required, options.min_correlation_corroborated);
+        assert!(corroborated.passes());
+        // One corner fewer: the image alone carries it, and 0.2 is not enough.
+        let alone = judged(CORROBORATING_CORNERS - 1);
+        assert_eq!(alone.required, options.min_correlation_far);
+        assert!(!alone.passes());
     }
 }

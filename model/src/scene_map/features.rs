@@ -338,6 +338,22 @@ impl FeatureMatches {
         }
     }
 
+    /// Distinctive matches of `points` seen at `pose`: each projected to its own pixel.
+    #[cfg(test)]
+    pub(super) fn seen_at(pose: &WorldToCamera, points: &[[f64; 3]], k: &Intrinsics) -> Self {
+        let pixel = |point: &[f64; 3]| {
+            let camera = pose.rotation * Vector3::from(*point) + pose.translation;
+            let projected = k.project(&Point3::from(camera)).expect("in front of the camera");
+            [projected.x, projected.y]
+        };
+        FeatureMatches {
+            pixels: points.iter().map(pixel).collect(),
+            points: points.to_vec(),
+            distinctive: vec![true; points.len()],
+            k: *k,
+        }
+    }
+
     /// RANSAC-PnP on the matches: a start for [`super::relocalize`], not an answer (the
     /// alignment refines it and the verdict judges it). `None` when too few matches agree
     /// on a pose.
