@@ -367,8 +367,9 @@ fn a_frame_whose_views_no_start_reaches_is_found_from_the_maps_features() {
     let found = relocalize(&map, &query, &support, None, &options).unwrap();
     let found_error = error(&found.pose);
     assert!(found_error.translation_m < 0.01 && found_error.rotation_deg < 0.5, "{found_error:?}");
-    // Near the matched pose, the hypotheses' threshold applies.
-    assert_eq!(found.required, options.min_correlation_hypothesis);
+    // Near the matched pose the hypotheses' threshold applies, and with this many of the
+    // matched corners agreeing the lower one of a corroborated pose.
+    assert_eq!(found.required, options.min_correlation_corroborated);
     // The matched corners agree with the pose found, and few with the camera 0.3 m aside
     // (what would single out the pose against such a copy of the view).
     let aside = WorldToCamera {

@@ -1211,14 +1211,19 @@ mod tests {
                 .map(|[x, y, z]| [x - 1.0, y, z])
                 .collect()
         };
-        let judged = |count: usize| {
+        let judged_near = |count: usize, matched: Option<&WorldToCamera>| {
             let features = FeatureMatches::seen_at(&far.pose, &corners(count), &k);
-            let support =
-                Support { solver: Some(&solver), features: Some(&features), ..Support::default() };
+            let support = Support {
+                solver: Some(&solver),
+                matched,
+                features: Some(&features),
+                ..Support::default()
+            };
             let mut alignment = far;
             support.judge(&mut alignment, &options);
             alignment
         };
+        let judged = |count: usize| judged_near(count, None);
         let corroborated = judged(CORROBORATING_CORNERS);
         assert_eq!(corroborated.agreeing, Some(CORROBORATING_CORNERS));
         assert_eq!(corroborated.required, options.min_correlation_corroborated);
@@ -1227,5 +1232,11 @@ mod tests {
         let alone = judged(CORROBORATING_CORNERS - 1);
         assert_eq!(alone.required, options.min_correlation_far);
         assert!(!alone.passes());
+        // Near the matched pose, the hypotheses' threshold, unless the corners corroborate.
+        let matched = far.pose;
+        let near_matched = judged_near(CORROBORATING_CORNERS - 1, Some(&matched));
+        assert_eq!(near_matched.required, options.min_correlation_hypothesis);
+        let corroborated = judged_near(CORROBORATING_CORNERS, Some(&matched));
+        assert_eq!(corroborated.required, options.min_correlation_corroborated);
     }
 }
