@@ -1207,8 +1207,7 @@ mod tests {
         // x = -1).
         let corners = |count: usize| -> Vec<[f64; 3]> {
             (0..count)
-                .map(|i| [(i % 10) as f64 * 0.2 - 1.0, (i / 10) as f64 * 0.2 - 0.5, 2.0])
-                .map(|[x, y, z]| [x - 1.0, y, z])
+                .map(|i| [(i % 10) as f64 * 0.2 - 2.0, (i / 10) as f64 * 0.2 - 0.5, 2.0])
                 .collect()
         };
         let judged_near = |count: usize, matched: Option<&WorldToCamera>| {

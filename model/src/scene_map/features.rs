@@ -13,7 +13,7 @@
 use std::borrow::Cow;
 use std::sync::LazyLock;
 
-use nalgebra::{Point3, Vector3};
+use nalgebra::{Point2, Point3, Vector3};
 use rayon::prelude::*;
 
 use super::align::resized;
@@ -342,8 +342,7 @@ impl FeatureMatches {
     #[cfg(test)]
     pub(super) fn seen_at(pose: &WorldToCamera, points: &[[f64; 3]], k: &Intrinsics) -> Self {
         let pixel = |point: &[f64; 3]| {
-            let camera = pose.rotation * Vector3::from(*point) + pose.translation;
-            let projected = k.project(&Point3::from(camera)).expect("in front of the camera");
+            let projected = projected(pose, point, k).expect("in front of the camera");
             [projected.x, projected.y]
         };
         FeatureMatches {
@@ -386,13 +385,19 @@ impl FeatureMatches {
             .zip(&self.distinctive)
             .filter(|(_, distinctive)| **distinctive)
             .filter(|((pixel, point), _)| {
-                let camera = pose.rotation * Vector3::from(**point) + pose.translation;
-                self.k.project(&Point3::from(camera)).is_some_and(|projected| {
+                projected(pose, point, &self.k).is_some_and(|projected| {
                     (projected.x - pixel[0]).hypot(projected.y - pixel[1]) <= AGREEMENT_PX
                 })
             })
             .count()
     }
+}
+
+/// The pixel where a camera at `pose` with intrinsics `k` sees world `point`; `None`
+/// behind it.
+fn projected(pose: &WorldToCamera, point: &[f64; 3], k: &Intrinsics) -> Option<Point2<f64>> {
+    let camera = pose.rotation * Vector3::from(*point) + pose.translation;
+    k.project(&Point3::from(camera))
 }
 
 /// How far (pixels at the features' scale) a match may project from its corner and agree
