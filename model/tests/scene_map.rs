@@ -684,6 +684,30 @@ fn a_weak_pass_near_the_solvers_pose_competes_with_the_search() {
 }
 
 #[test]
+fn the_truth_beside_a_refused_pose_of_the_search_is_found() {
+    let k = Intrinsics { fx: 262.0, fy: 262.0, cx: 159.5, cy: 119.5 };
+    let options = AlignmentOptions { retrieved_views: 0, ..AlignmentOptions::default() };
+    let map = wall_map(&k, None);
+    let image = GrayImage::from_rgb(&wall_view(0.2, &k, None));
+    let query = Query::new(&map, &image, &k, &options).unwrap();
+    let at = |x: f64| WorldToCamera::from_camera_to_world(&Isometry3::translation(x, 0.0, 0.0));
+    // The only start, 1.2 m along the wall from the truth: farther than its search turns
+    // reach, so its descents end on the wall away from the truth, where nothing matches.
+    let start = at(1.4);
+    let support = Support { hypotheses: std::slice::from_ref(&start), ..Support::default() };
+    let found = relocalize(&map, &query, &support, None, &options).unwrap();
+    // The descents from around that refused pose reach the truth, which passes the bar of
+    // a pose found so.
+    assert!(found.trusted() && found.required >= options.min_correlation_around, "{found:?}");
+    let error = pose_error(&camera_to_world(&found.pose), &camera_to_world(&at(0.2)));
+    assert!(error.translation_m < 0.04 && error.rotation_deg < 0.5, "{error:?}");
+    // Under a bar that no pose found around reaches, nothing the search found passes.
+    let unreachable = AlignmentOptions { min_correlation_around: 2.0, ..options.clone() };
+    let refused = relocalize(&map, &query, &support, None, &unreachable).unwrap();
+    assert!(!refused.passes(), "{refused:?}");
+}
+
+#[test]
 fn wrong_poses_match_well_only_where_the_wallpaper_repeats() {
     let k = Intrinsics { fx: 262.0, fy: 262.0, cx: 159.5, cy: 119.5 };
     let options = AlignmentOptions::default();

@@ -10,6 +10,7 @@ use nalgebra::{SMatrix, SVector, Vector3, Vector6};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use super::calibration::wrong_starts;
 use super::features::FeatureMatches;
 use super::{GrayImage, SceneMap, detail_image};
 use crate::camera::Intrinsics;
@@ -65,6 +66,14 @@ pub struct AlignmentOptions {
     /// the brightness correlates weakly (base room b0's right poses at 0.15-0.30 with 45-63
     /// corners agreeing, docs/scene-map.md).
     pub min_correlation_corroborated: f64,
+    /// The threshold, whatever its support, for a pose that [`relocalize`] finds only by
+    /// looking around the search's best pose where that does not pass: at least the far
+    /// threshold, and on a calibrated map at least the highest correlation a wrong pose
+    /// reached there plus [`AlignmentOptions::wrong_pose_margin`], above the far threshold's
+    /// cap ([`AlignmentOptions::for_map`]). Base room a0's wallpaper (wrong poses up to 0.78,
+    /// far threshold 0.45): two copies 0.9-1.0 m off passed at 0.76 found so
+    /// (docs/scene-map.md).
+    pub min_correlation_around: f64,
     /// On a calibrated map ([`SceneMap::wrong_pose_correlation`]), the far threshold is the
     /// highest correlation a wrong pose reached there plus this margin, within
     /// [`AlignmentOptions::min_correlation`]..[`AlignmentOptions::min_correlation_far`]
@@ -103,6 +112,7 @@ impl Default for AlignmentOptions {
             min_correlation_hypothesis: 0.35,
             min_correlation_far: 0.45,
             min_correlation_corroborated: 0.15,
+            min_correlation_around: 0.45,
             wrong_pose_margin: 0.1,
             settle_correlation: 0.45,
             near_m: 0.5,
@@ -114,15 +124,16 @@ impl Default for AlignmentOptions {
 }
 
 impl AlignmentOptions {
-    /// These options with the far threshold of `map`'s calibration, and the hypotheses'
-    /// threshold not above it; as they are for a map without one.
+    /// These options with the far threshold of `map`'s calibration, the hypotheses'
+    /// threshold not above it, and the threshold of a pose found around a refused one not
+    /// below the calibration's measure, uncapped; as they are for a map without one.
     pub fn for_map(&self, map: &SceneMap) -> AlignmentOptions {
         let Some(wrong) = map.wrong_pose_correlation else { return self.clone() };
-        let far = (f64::from(wrong) + self.wrong_pose_margin)
-            .min(self.min_correlation_far)
-            .max(self.min_correlation);
+        let measured = f64::from(wrong) + self.wrong_pose_margin;
+        let far = measured.min(self.min_correlation_far).max(self.min_correlation);
         AlignmentOptions {
             min_correlation_far: far,
+            min_correlation_around: self.min_correlation_around.min(far).max(measured),
             min_correlation_hypothesis: self.min_correlation_hypothesis.min(far),
             ..self.clone()
         }
@@ -831,7 +842,9 @@ enum Settle {
 /// [`AlignmentOptions::settle_correlation`] ends the descents at once; any other passing
 /// pose is checked against the remaining starts and then beside it ([`RIVAL_SHIFTS_M`]):
 /// a better pose there replaces it (a descent can stop one period of a texture short of
-/// the truth), an about equal one makes the view ambiguous.
+/// the truth), an about equal one makes the view ambiguous. Where none passes and nothing
+/// settles ([`relocalize`]), the best is looked around first, from the calibration's wrong
+/// starts.
 fn descend_from(
     map: &SceneMap,
     query: &Query,
@@ -861,25 +874,43 @@ fn descend_from(
             return Some(best);
         }
     }
+    // Descents from each of `starts` (rough searches first), judged and added (needing at
+    // least `bar`), until the view turns out ambiguous.
+    let look_from = |starts: Vec<WorldToCamera>, bar: f64, aligned: &mut Vec<Alignment>| {
+        for start in starts {
+            if query.out_of_time() {
+                break;
+            }
+            let Some(mut alignment) = rough_descent(map, query, &start, options) else {
+                continue;
+            };
+            support.judge(&mut alignment, options);
+            alignment.required = alignment.required.max(bar);
+            aligned.push(alignment);
+            if answer(aligned, options).is_some_and(|best| best.rival.is_some()) {
+                break;
+            }
+        }
+    };
+    let refused = answer(&aligned, options)?;
+    // The search's best pose does not pass: a near miss a stripe or a shelf short of the
+    // truth, or a pose on the wrong wall. Descents from around it (the calibration's wrong
+    // starts: shifted up to a metre, turned, the keyframes some way off) can reach the
+    // truth, which then competes, but needs what the room's wrong poses scored
+    // ([`AlignmentOptions::min_correlation_around`]).
+    if !refused.passes() && settle == Settle::Never {
+        let around = wrong_starts(map, &refused.pose);
+        look_from(around, options.min_correlation_around, &mut aligned);
+    }
     let first = answer(&aligned, options)?;
-    if !first.passes() {
+    if !first.passes() || first.rival.is_some() {
         return Some(checked(first));
     }
-    for [x, y] in RIVAL_SHIFTS_M {
-        if query.out_of_time() {
-            break;
-        }
-        let shifted = WorldToCamera {
-            rotation: first.pose.rotation,
-            translation: first.pose.translation - Vector3::new(x, y, 0.0),
-        };
-        let Some(mut alignment) = rough_descent(map, query, &shifted, options) else { continue };
-        support.judge(&mut alignment, options);
-        aligned.push(alignment);
-        if answer(&aligned, options).is_some_and(|best| best.rival.is_some()) {
-            break;
-        }
-    }
+    let beside = RIVAL_SHIFTS_M.iter().map(|[x, y]| WorldToCamera {
+        rotation: first.pose.rotation,
+        translation: first.pose.translation - Vector3::new(*x, *y, 0.0),
+    });
+    look_from(beside.collect(), f64::NEG_INFINITY, &mut aligned);
     answer(&aligned, options).map(checked)
 }
 
@@ -1123,6 +1154,13 @@ mod tests {
         // Never under the solver's threshold, never above the configured far one.
         assert_eq!(thresholds(Some(-1.0)), (0.25, 0.25, 0.25));
         assert_eq!(thresholds(Some(0.7)), (0.25, 0.35, 0.45));
+        // A pose found around a refused one needs the far threshold, and above its cap
+        // what the room's wrong poses scored plus the margin.
+        let around = |wrong| options.for_map(&map(wrong)).min_correlation_around;
+        assert_eq!(around(None), 0.45);
+        assert_eq!(around(Some(-1.0)), 0.25);
+        assert!((around(Some(0.2)) - 0.3).abs() < 1e-6, "{}", around(Some(0.2)));
+        assert!((around(Some(0.7)) - 0.8).abs() < 1e-6, "{}", around(Some(0.7)));
     }
 
     #[test]

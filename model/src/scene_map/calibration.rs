@@ -96,7 +96,8 @@ pub fn wrong_pose_correlation(
 }
 
 /// Starts that are not the truth: shifted, turned, and the nearest keyframes some way off.
-fn wrong_starts(map: &SceneMap, truth: &WorldToCamera) -> Vec<WorldToCamera> {
+/// Also where [`super::relocalize`] looks around a pose that does not pass.
+pub(super) fn wrong_starts(map: &SceneMap, truth: &WorldToCamera) -> Vec<WorldToCamera> {
     let shifted = SHIFTS_M.iter().map(|&[x, y, z]| WorldToCamera {
         rotation: truth.rotation,
         translation: truth.translation - Vector3::new(x, y, z),

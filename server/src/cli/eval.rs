@@ -40,7 +40,8 @@ pub struct EvalArgs {
     /// Smallest correlation of the scene map's detail with the image at the aligned pose,
     /// wherever it started (default: the service's, 0.25 near the solver's pose, 0.35 near
     /// another hypothesis, 0.45 otherwise, or the far threshold of the map's calibration;
-    /// 0.15 where 45 of the matched corners agree).
+    /// 0.15 where 45 of the matched corners agree; for a pose found only around a refused
+    /// one, at least the room's wrong poses plus 0.1).
     #[arg(long)]
     min_correlation: Option<f64>,
     /// Views of the scene map tried as starts when the solver's pose does not align (default:
@@ -80,6 +81,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         options.alignment.min_correlation_hypothesis = required;
         options.alignment.min_correlation_far = required;
         options.alignment.min_correlation_corroborated = required;
+        options.alignment.min_correlation_around = required;
     }
     if let Some(views) = args.retrieved_views {
         options.alignment.retrieved_views = views;
