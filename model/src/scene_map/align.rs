@@ -832,7 +832,12 @@ const PRE_RANKED_PER_START: usize = 4;
 /// [`AlignmentOptions::settle_correlation`] is [`descend_from`]'s answer at once.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Settle {
+    /// [`align`]'s descents from the solver's pose. Where none passes, the caller goes on to
+    /// [`relocalize`], so the refused pose is not looked around here: that would be done
+    /// twice.
     Now,
+    /// [`relocalize`]'s search, the last word: where none of its poses passes, the best is
+    /// looked around.
     Never,
 }
 
