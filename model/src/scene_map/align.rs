@@ -849,7 +849,7 @@ enum Settle {
 /// a better pose there replaces it (a descent can stop one period of a texture short of
 /// the truth), an about equal one makes the view ambiguous. Where none passes and nothing
 /// settles ([`relocalize`]), the best is looked around first, from the calibration's wrong
-/// starts.
+/// starts, then a hand's breadth around ([`NEAR_SHIFTS_M`]).
 fn descend_from(
     map: &SceneMap,
     query: &Query,
@@ -879,14 +879,17 @@ fn descend_from(
             return Some(best);
         }
     }
-    // Descents from each of `starts` (rough searches first), judged and added (needing at
-    // least `bar`), until the view turns out ambiguous.
-    let look_from = |starts: Vec<WorldToCamera>, bar: f64, aligned: &mut Vec<Alignment>| {
+    // Descents (`descent`) from each of `starts`, judged and added (needing at least
+    // `bar`), until the view turns out ambiguous.
+    let look_from = |starts: Vec<WorldToCamera>,
+                     descent: &dyn Fn(&WorldToCamera) -> Option<Alignment>,
+                     bar: f64,
+                     aligned: &mut Vec<Alignment>| {
         for start in starts {
             if query.out_of_time() {
                 break;
             }
-            let Some(mut alignment) = rough_descent(map, query, &start, options) else {
+            let Some(mut alignment) = descent(&start) else {
                 continue;
             };
             support.judge(&mut alignment, options);
@@ -903,9 +906,24 @@ fn descend_from(
     // starts: shifted up to a metre, turned, the keyframes some way off) can reach the
     // truth, which then competes, but needs what the room's wrong poses scored
     // ([`AlignmentOptions::min_correlation_around`]).
+    let rough = |start: &WorldToCamera| rough_descent(map, query, start, options);
     if !refused.passes() && settle == Settle::Never {
         let around = wrong_starts(map, &refused.pose);
-        look_from(around, options.min_correlation_around, &mut aligned);
+        look_from(around, &rough, options.min_correlation_around, &mut aligned);
+        // Still none passes: the truth can lie a hand's breadth away, where a descent from
+        // the coarsest level slides back into the refused pose's basin. Descents from the
+        // level below it, as for a matched pose, from the refused pose shifted a little
+        // along each axis (base rooms: the truth of 7 of 17 frames refused 5-27 cm off,
+        // docs/scene-map.md).
+        let near = NEAR_SHIFTS_M.iter().map(|&[x, y, z]| WorldToCamera {
+            rotation: refused.pose.rotation,
+            translation: refused.pose.translation - Vector3::new(x, y, z),
+        });
+        let below = query.coarsest().0.saturating_sub(1);
+        let finer = |start: &WorldToCamera| descend_below(map, query, *start, below, options);
+        if answer(&aligned, options).is_some_and(|best| !best.passes()) {
+            look_from(near.collect(), &finer, options.min_correlation_around, &mut aligned);
+        }
     }
     let first = answer(&aligned, options)?;
     if !first.passes() || first.rival.is_some() {
@@ -915,7 +933,7 @@ fn descend_from(
         rotation: first.pose.rotation,
         translation: first.pose.translation - Vector3::new(*x, *y, 0.0),
     });
-    look_from(beside.collect(), f64::NEG_INFINITY, &mut aligned);
+    look_from(beside.collect(), &rough, f64::NEG_INFINITY, &mut aligned);
     answer(&aligned, options).map(checked)
 }
 
@@ -1002,6 +1020,18 @@ const AGREEING_MARGIN: usize = 3;
 /// search there; for a view that is unique they fail or come back.
 const RIVAL_SHIFTS_M: [[f64; 2]; 6] =
     [[0.3, 0.0], [-0.3, 0.0], [0.6, 0.0], [-0.6, 0.0], [0.0, 0.3], [0.0, -0.3]];
+
+/// Camera shifts (x right, y down, z forward; metres) from which [`descend_from`] descends
+/// again, from the level below the coarsest, where nothing around the search's best pose
+/// passes: 0.15 m put a floor view of base room a3 7 cm off at 0.78 (docs/scene-map.md).
+const NEAR_SHIFTS_M: [[f64; 3]; 6] = [
+    [0.1, 0.0, 0.0],
+    [-0.1, 0.0, 0.0],
+    [0.0, 0.1, 0.0],
+    [0.0, -0.1, 0.0],
+    [0.0, 0.0, 0.1],
+    [0.0, 0.0, -0.1],
+];
 
 /// Fewest visible points at pyramid level `depth` (a quarter per level down).
 fn min_points(options: &AlignmentOptions, depth: usize) -> usize {
