@@ -80,6 +80,12 @@ impl WorldToCamera {
         ]
     }
 
+    /// The same view from a camera moved by `shift` along its own axes (x right, y down,
+    /// z forward; metres).
+    pub fn moved(&self, shift: Vector3<f64>) -> WorldToCamera {
+        WorldToCamera { rotation: self.rotation, translation: self.translation - shift }
+    }
+
     /// Applies a left perturbation `(w, dt)` in the camera frame.
     pub fn retract(&self, step: &Vector6<f64>) -> WorldToCamera {
         let turn = Rotation3::new(Vector3::new(step[0], step[1], step[2]));

@@ -915,13 +915,11 @@ fn descend_from(
         // level below it, as for a matched pose, from the refused pose shifted a little
         // along each axis (base rooms: the truth of 7 of 17 frames refused 5-27 cm off,
         // docs/scene-map.md).
-        let near = NEAR_SHIFTS_M.iter().map(|&[x, y, z]| WorldToCamera {
-            rotation: refused.pose.rotation,
-            translation: refused.pose.translation - Vector3::new(x, y, z),
-        });
-        let below = query.coarsest().0.saturating_sub(1);
-        let finer = |start: &WorldToCamera| descend_below(map, query, *start, below, options);
         if answer(&aligned, options).is_some_and(|best| !best.passes()) {
+            let near =
+                NEAR_SHIFTS_M.iter().map(|&[x, y, z]| refused.pose.moved(Vector3::new(x, y, z)));
+            let below = query.coarsest().0.saturating_sub(1);
+            let finer = |start: &WorldToCamera| descend_below(map, query, *start, below, options);
             look_from(near.collect(), &finer, options.min_correlation_around, &mut aligned);
         }
     }
@@ -929,10 +927,7 @@ fn descend_from(
     if !first.passes() || first.rival.is_some() {
         return Some(checked(first));
     }
-    let beside = RIVAL_SHIFTS_M.iter().map(|[x, y]| WorldToCamera {
-        rotation: first.pose.rotation,
-        translation: first.pose.translation - Vector3::new(*x, *y, 0.0),
-    });
+    let beside = RIVAL_SHIFTS_M.iter().map(|&[x, y]| first.pose.moved(Vector3::new(x, y, 0.0)));
     look_from(beside.collect(), &rough, f64::NEG_INFINITY, &mut aligned);
     answer(&aligned, options).map(checked)
 }

@@ -98,10 +98,7 @@ pub fn wrong_pose_correlation(
 /// Starts that are not the truth: shifted, turned, and the nearest keyframes some way off.
 /// Also where [`super::relocalize`] looks around a pose that does not pass.
 pub(super) fn wrong_starts(map: &SceneMap, truth: &WorldToCamera) -> Vec<WorldToCamera> {
-    let shifted = SHIFTS_M.iter().map(|&[x, y, z]| WorldToCamera {
-        rotation: truth.rotation,
-        translation: truth.translation - Vector3::new(x, y, z),
-    });
+    let shifted = SHIFTS_M.iter().map(|&[x, y, z]| truth.moved(Vector3::new(x, y, z)));
     let turned = TURNS_DEG
         .iter()
         .map(|deg| truth.retract(&Vector6::new(0.0, deg.to_radians(), 0.0, 0.0, 0.0, 0.0)));
