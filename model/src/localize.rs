@@ -4,6 +4,7 @@
 //! pose is reported when the map's detail agrees with the image there. Also the
 //! evaluation of a scene's test split, which runs exactly this path per frame.
 
+use std::cell::OnceCell;
 use std::ops::ControlFlow;
 use std::time::{Duration, Instant};
 
@@ -303,6 +304,11 @@ pub fn solve(
     Ok(estimate)
 }
 
+/// Matched corners agreeing with a pose distinct from the one the solver's descents settle
+/// on, with at most a third as many agreeing with that one, that send it to the search: as
+/// many as let a pose pass on a weak match (`align.rs`).
+const CONTRADICTING_CORNERS: usize = 45;
+
 /// Aligns the image to the map and replaces the verdict by the map's: the aligned pose when
 /// the map's detail agrees with the image, else not localized. The alignment starts from the
 /// solver's best hypothesis; when that does not align (or there is none), or aligns only
@@ -336,12 +342,31 @@ pub fn check_with_map(
     let is_weak = |a: &Alignment| {
         a.passes() && a.rival.is_none() && a.correlation < alignment.settle_correlation
     };
+    // The query's corners matched to the map's: the search's evidence, and a check on a
+    // pose that would settle (computed once, where needed).
+    let matches = OnceCell::new();
+    let features = || matches.get_or_init(|| FeatureMatches::new(map, &gray, intrinsics));
+    // A pose that settles near the solver's pose is still set against the matched corners:
+    // where many of them agree with a distinct pose and few with it, it is only a weak
+    // pass, which the search's poses compete with. The network can be wrong with a pose
+    // that aligns well: a plain wall slides along itself (the new room's last test views
+    // after 2 and 5 minutes, 1.6-1.8 m and 23-28 deg off at 0.45-0.57).
+    let contradicted = |a: &Alignment| {
+        features().contradict(&a.pose, CONTRADICTING_CORNERS, |x, y| alignment.distinct(x, y))
+    };
+    let settles = |a: &Alignment| a.passes() && a.rival.is_none() && !is_weak(a);
+    let contradicted_pass =
+        from_solver.filter(|(a, _)| !a.cut_short && settles(a) && contradicted(a)).map(|(a, _)| a);
     let aligned = match from_solver {
         // An ambiguous view stays ambiguous: searching elsewhere could find one copy alone.
         // A pose cut short by the deadline leaves no time for a search.
-        Some((a, _)) if (a.passes() && !is_weak(&a)) || a.cut_short => from_solver,
+        Some((a, _))
+            if contradicted_pass.is_none() && ((a.passes() && !is_weak(&a)) || a.cut_short) =>
+        {
+            from_solver
+        }
         _ => {
-            let weak_pass = from_solver.map(|(a, _)| a).filter(is_weak);
+            let weak_pass = from_solver.map(|(a, _)| a).filter(is_weak).or(contradicted_pass);
             let searched = match &query {
                 Some(query) => {
                     let cells = CellCorrespondences::new(prediction);
@@ -350,13 +375,13 @@ pub fn check_with_map(
                         &prediction.intrinsics,
                         &options.hypotheses,
                     )?;
-                    let features = FeatureMatches::new(map, &gray, intrinsics);
+                    let features = features();
                     let matched = features.pose();
                     let support = Support {
                         solver: candidate.as_ref(),
                         hypotheses: &hypotheses,
                         matched: matched.as_ref(),
-                        features: Some(&features),
+                        features: Some(features),
                     };
                     relocalize(map, query, &support, weak_pass, &alignment)
                 }

@@ -379,6 +379,13 @@ fn a_frame_whose_views_no_start_reaches_is_found_from_the_maps_features() {
     let agreeing = found.agreeing.expect("the corners were matched");
     assert!(agreeing >= 15, "{agreeing} corners agree");
     assert!(features.agreeing(&aside) * 3 <= agreeing, "{}", features.agreeing(&aside));
+    // So the corners speak against the pose aside (which a settling pose is checked
+    // against), not against the one found, nor against the pose aside where it would take
+    // more of them than agree.
+    let distinct = |a: &WorldToCamera, b: &WorldToCamera| options.distinct(a, b);
+    assert!(features.contradict(&aside, agreeing / 2, distinct));
+    assert!(!features.contradict(&found.pose, agreeing / 2, distinct));
+    assert!(!features.contradict(&aside, 1000, distinct));
 
     // A map without features gives no matched pose.
     let plain = SceneMap { features: Vec::new(), ..map.clone() };

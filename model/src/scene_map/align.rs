@@ -671,7 +671,8 @@ pub fn align(
 /// a query whose solver pose does not align, or aligns only weakly: `weak` is a pose that
 /// [`align`] brought to pass below [`AlignmentOptions::settle_correlation`], where a near
 /// miss passes as a right pose does (base room c3: 32 cm off at 0.26 near the solver's
-/// pose, where the search finds the truth at 0.90); it competes with the search's poses.
+/// pose, where the search finds the truth at 0.90), or one above it that the query's
+/// matched corners speak against (`localize.rs`); it competes with the search's poses.
 /// `None` when no start sees enough of the map.
 pub fn relocalize(
     map: &SceneMap,

@@ -393,6 +393,23 @@ impl FeatureMatches {
     }
 }
 
+impl FeatureMatches {
+    /// Whether the matched corners speak against `pose`: their own pose is distinct from it
+    /// (`distinct`), at least `corners` of them agree with theirs, and at most a third as
+    /// many with `pose`.
+    pub fn contradict(
+        &self,
+        pose: &WorldToCamera,
+        corners: usize,
+        distinct: impl Fn(&WorldToCamera, &WorldToCamera) -> bool,
+    ) -> bool {
+        self.pose().is_some_and(|matched| {
+            let theirs = self.agreeing(&matched);
+            distinct(&matched, pose) && theirs >= corners && 3 * self.agreeing(pose) <= theirs
+        })
+    }
+}
+
 /// The pixel where a camera at `pose` with intrinsics `k` sees world `point`; `None`
 /// behind it.
 fn projected(pose: &WorldToCamera, point: &[f64; 3], k: &Intrinsics) -> Option<Point2<f64>> {
