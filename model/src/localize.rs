@@ -342,19 +342,31 @@ pub fn check_with_map(
     let is_weak = |a: &Alignment| {
         a.passes() && a.rival.is_none() && a.correlation < alignment.settle_correlation
     };
-    // The query's corners matched to the map's: the search's evidence, and a check on a
-    // pose that would settle (computed once, where needed).
+    // The query's corners matched to the map's, and their pose: the search's evidence,
+    // and a check on a pose that would settle (computed once, where needed).
     let matches = OnceCell::new();
-    let features = || matches.get_or_init(|| FeatureMatches::new(map, &gray, intrinsics));
+    let features = || {
+        matches.get_or_init(|| {
+            let features = FeatureMatches::new(map, &gray, intrinsics);
+            let matched = features.pose();
+            (features, matched)
+        })
+    };
     // A pose that settles near the solver's pose is still set against the matched corners:
     // where many of them agree with a distinct pose and few with it, it is only a weak
     // pass, which the search's poses compete with. The network can be wrong with a pose
     // that aligns well: a plain wall slides along itself (the new room's last test views
     // after 2 and 5 minutes, 1.6-1.8 m and 23-28 deg off at 0.45-0.57).
     let contradicted = |a: &Alignment| {
-        features().contradict(&a.pose, CONTRADICTING_CORNERS, |x, y| alignment.distinct(x, y))
+        let (features, matched) = features();
+        matched.as_ref().is_some_and(|matched| {
+            let distinct = |x: &WorldToCamera, y: &WorldToCamera| alignment.distinct(x, y);
+            features.contradict(matched, &a.pose, CONTRADICTING_CORNERS, distinct)
+        })
     };
-    let settles = |a: &Alignment| a.passes() && a.rival.is_none() && !is_weak(a);
+    let settles = |a: &Alignment| {
+        a.passes() && a.rival.is_none() && a.correlation >= alignment.settle_correlation
+    };
     let contradicted_pass =
         from_solver.filter(|(a, _)| !a.cut_short && settles(a) && contradicted(a)).map(|(a, _)| a);
     let aligned = match from_solver {
@@ -375,8 +387,7 @@ pub fn check_with_map(
                         &prediction.intrinsics,
                         &options.hypotheses,
                     )?;
-                    let features = features();
-                    let matched = features.pose();
+                    let (features, matched) = features();
                     let support = Support {
                         solver: candidate.as_ref(),
                         hypotheses: &hypotheses,

@@ -383,9 +383,9 @@ fn a_frame_whose_views_no_start_reaches_is_found_from_the_maps_features() {
     // against), not against the one found, nor against the pose aside where it would take
     // more of them than agree.
     let distinct = |a: &WorldToCamera, b: &WorldToCamera| options.distinct(a, b);
-    assert!(features.contradict(&aside, agreeing / 2, distinct));
-    assert!(!features.contradict(&found.pose, agreeing / 2, distinct));
-    assert!(!features.contradict(&aside, 1000, distinct));
+    assert!(features.contradict(&matched, &aside, agreeing / 2, distinct));
+    assert!(!features.contradict(&matched, &found.pose, agreeing / 2, distinct));
+    assert!(!features.contradict(&matched, &aside, 1000, distinct));
 
     // A map without features gives no matched pose.
     let plain = SceneMap { features: Vec::new(), ..map.clone() };

@@ -391,22 +391,20 @@ impl FeatureMatches {
             })
             .count()
     }
-}
 
-impl FeatureMatches {
-    /// Whether the matched corners speak against `pose`: their own pose is distinct from it
-    /// (`distinct`), at least `corners` of them agree with theirs, and at most a third as
+    /// Whether the matched corners speak against `pose`: their own pose `matched` (from
+    /// [`FeatureMatches::pose`], which the caller keeps for the search) is distinct from it
+    /// (`distinct`), at least `corners` of them agree with `matched`, and at most a third as
     /// many with `pose`.
     pub fn contradict(
         &self,
+        matched: &WorldToCamera,
         pose: &WorldToCamera,
         corners: usize,
         distinct: impl Fn(&WorldToCamera, &WorldToCamera) -> bool,
     ) -> bool {
-        self.pose().is_some_and(|matched| {
-            let theirs = self.agreeing(&matched);
-            distinct(&matched, pose) && theirs >= corners && 3 * self.agreeing(pose) <= theirs
-        })
+        let theirs = self.agreeing(matched);
+        distinct(matched, pose) && theirs >= corners && 3 * self.agreeing(pose) <= theirs
     }
 }
 
