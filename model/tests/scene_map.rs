@@ -15,7 +15,7 @@ use ofvl_model::localize::{
     evaluate, solve,
 };
 use ofvl_model::net::{InferenceNet, MultiSceneNet, NetConfig, export};
-use ofvl_model::pose::metrics::pose_error;
+use ofvl_model::pose::metrics::{PoseError, pose_error};
 use ofvl_model::pose::{CameraPose, NotLocalizedReason, PoseEstimate, Verdict, WorldToCamera};
 use ofvl_model::scene_map::{
     Alignment, AlignmentOptions, FeatureMatches, GrayImage, LazyViews, MapOptions, Query, SceneMap,
@@ -327,18 +327,57 @@ fn a_frame_that_no_keyframe_looks_like_is_found_from_the_maps_views() {
     // The only keyframes stand beside the frame's camera looking elsewhere: a search about
     // them alone does not reach the frame's view.
     let map = map_looking_away_from(&frames, frame);
-    let image = GrayImage::from_rgb(&frame.load_color().unwrap());
     let options = AlignmentOptions::default();
-    let query = Query::new(&map, &image, &frame.intrinsics, &options).unwrap();
-    let error = |a: &Alignment| pose_error(&camera_to_world(&a.pose), &frame.pose);
-
-    let keyframes_only = AlignmentOptions { retrieved_views: 0, ..options.clone() };
-    let missed = relocalize(&map, &query, &Support::default(), None, &keyframes_only);
-    assert!(missed.is_none_or(|a| error(&a).translation_m > 0.1), "{missed:?}");
+    let no_views = AlignmentOptions { retrieved_views: 0, free_space_views: 0, ..options.clone() };
+    let missed = relocalized(&map, frame, &no_views);
+    assert!(missed.is_none_or(|e| e.translation_m > 0.1), "{missed:?}");
     // Found from a view of the map at a keyframe's position (whether the image alone carries
     // it is the verdict's business: this frame's true pose scores 0.23).
-    let found = relocalize(&map, &query, &Support::default(), None, &options).unwrap();
-    let error = error(&found);
+    let keyframes_views = AlignmentOptions { free_space_views: 0, ..options.clone() };
+    for options in [keyframes_views, options] {
+        let error = relocalized(&map, frame, &options).unwrap();
+        assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
+    }
+}
+
+/// The error of the pose `map` relocalizes `frame` to from no support but its own starts
+/// (keyframes, views), if it aligns any.
+fn relocalized(map: &SceneMap, frame: &Frame, options: &AlignmentOptions) -> Option<PoseError> {
+    let image = GrayImage::from_rgb(&frame.load_color().unwrap());
+    let query = Query::new(map, &image, &frame.intrinsics, options).unwrap();
+    let found = relocalize(map, &query, &Support::default(), None, options)?;
+    Some(pose_error(&camera_to_world(&found.pose), &frame.pose))
+}
+
+#[test]
+fn a_frame_far_from_every_keyframe_is_found_from_views_across_the_room() {
+    let (_dir, scenes) = rooms();
+    let frames = train_frames(&scenes[0]);
+    let frame = &frames[27];
+    // The only keyframes stand at the training camera farthest from the frame's, looking
+    // two ways (turned about the rooms' up, +z): views from there are too far away to climb
+    // to the frame's; views from positions across the room are not.
+    let centre = |f: &Frame| f.pose.translation.vector;
+    let distance = |f: &Frame| (centre(f) - centre(frame)).norm();
+    let farthest = frames.iter().max_by(|a, b| distance(a).total_cmp(&distance(b))).unwrap();
+    assert!(distance(farthest) > 1.5, "the farthest camera is {:.2} m away", distance(farthest));
+    let keyframes = [0.0f64, 90.0].map(|deg| {
+        let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), deg.to_radians());
+        let pose = Isometry3::from_parts(
+            Translation3::from(centre(farthest)),
+            turn * farthest.pose.rotation,
+        );
+        WorldToCamera::from_camera_to_world(&pose)
+    });
+    let map = SceneMap {
+        keyframes: keyframes.to_vec(),
+        ..SceneMap::build(&frames, &uncalibrated()).unwrap()
+    };
+    let options = AlignmentOptions::default();
+    let keyframes_views = AlignmentOptions { free_space_views: 0, ..options.clone() };
+    let missed = relocalized(&map, frame, &keyframes_views);
+    assert!(missed.is_none_or(|e| e.translation_m > 0.1), "{missed:?}");
+    let error = relocalized(&map, frame, &options).unwrap();
     assert!(error.translation_m < 0.01 && error.rotation_deg < 0.5, "{error:?}");
 }
 
@@ -351,7 +390,8 @@ fn a_frame_whose_views_no_start_reaches_is_found_from_the_maps_features() {
     // search reaches the frame's view.
     let map = map_looking_away_from(&frames, frame);
     let image = GrayImage::from_rgb(&frame.load_color().unwrap());
-    let options = AlignmentOptions { retrieved_views: 0, ..AlignmentOptions::default() };
+    let options =
+        AlignmentOptions { retrieved_views: 0, free_space_views: 0, ..Default::default() };
     let query = Query::new(&map, &image, &frame.intrinsics, &options).unwrap();
     let error = |pose: &WorldToCamera| pose_error(&camera_to_world(pose), &frame.pose);
     let missed = relocalize(&map, &query, &Support::default(), None, &options);
@@ -683,7 +723,7 @@ fn a_weak_pass_near_the_solvers_pose_competes_with_the_search() {
     // A weak pass at the truth with no other start (no hypotheses, keyframes, views or
     // features): still the answer.
     let alone = Support { solver: Some(&truth), ..Support::default() };
-    let no_views = AlignmentOptions { retrieved_views: 0, ..options.clone() };
+    let no_views = AlignmentOptions { retrieved_views: 0, free_space_views: 0, ..options.clone() };
     let found = relocalize(&map, &query, &alone, Some(weak_at(truth)), &no_views).unwrap();
     assert!(found.trusted(), "{found:?}");
     assert!(error(&found).translation_m < 0.04, "{:?}", error(&found));
@@ -693,7 +733,8 @@ fn a_weak_pass_near_the_solvers_pose_competes_with_the_search() {
 #[test]
 fn the_truth_beside_a_refused_pose_of_the_search_is_found() {
     let k = Intrinsics { fx: 262.0, fy: 262.0, cx: 159.5, cy: 119.5 };
-    let options = AlignmentOptions { retrieved_views: 0, ..AlignmentOptions::default() };
+    let options =
+        AlignmentOptions { retrieved_views: 0, free_space_views: 0, ..Default::default() };
     let map = wall_map(&k, None);
     let image = GrayImage::from_rgb(&wall_view(0.2, &k, None));
     let query = Query::new(&map, &image, &k, &options).unwrap();

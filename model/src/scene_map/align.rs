@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use super::calibration::wrong_starts;
 use super::features::FeatureMatches;
+use super::views::ViewsFrom;
 use super::{GrayImage, SceneMap, detail_image};
 use crate::camera::Intrinsics;
 use crate::pose::WorldToCamera;
@@ -50,6 +51,10 @@ pub struct AlignmentOptions {
     /// like the query ([`super::views`]), tried as rough starts by [`relocalize`] besides
     /// the network's hypotheses and the keyframes themselves (0: none).
     pub retrieved_views: usize,
+    /// Views of the map from positions across the room's free space ([`super::views`]),
+    /// tried after the keyframes' views (0: none): a camera can stand metres from every
+    /// keyframe.
+    pub free_space_views: usize,
     /// The verdict's threshold on [`Alignment::correlation`] for a pose within `near_m` of
     /// the solver's: the network corroborates it ([`Support`]).
     pub min_correlation: f64,
@@ -108,6 +113,7 @@ impl Default for AlignmentOptions {
             search_step_deg: 2.0,
             starts: 6,
             retrieved_views: 48,
+            free_space_views: 24,
             min_correlation: 0.25,
             min_correlation_hypothesis: 0.35,
             min_correlation_far: 0.45,
@@ -734,20 +740,16 @@ pub fn relocalize(
     // The views of the map most like the query have their own descents: ranked with the
     // rest, their wrong ones would crowd out the network's right ones, and vice versa.
     // They are found only once the network's descents have not settled: the climbs and
-    // their finer ranking take seconds.
-    let from_views = std::iter::once_with(|| {
-        if options.retrieved_views == 0 || query.out_of_time() {
+    // their finer ranking take seconds. The views from across the room come last, with
+    // descents of their own for the same reason: ranked with the keyframes' views, they
+    // crowded out right ones (base room c1, docs/scene-map.md).
+    let view_starts = |from: ViewsFrom, count: usize| {
+        if count == 0 || query.out_of_time() {
             return Vec::new();
         }
         let finest = &query.levels[0];
         let out_of_time = || query.out_of_time();
-        let views = map.views().starts(
-            map,
-            &finest.image,
-            &finest.k,
-            options.retrieved_views,
-            &out_of_time,
-        );
+        let views = map.views().starts(map, &finest.image, &finest.k, from, count, &out_of_time);
         let turns_per_view: Vec<Vec<(f64, WorldToCamera)>> = views
             .iter()
             .take_while(|_| !query.out_of_time())
@@ -768,8 +770,13 @@ pub fn relocalize(
         let mut ranked = ranked_finer(map, query, refined_views, RETRIEVED_DESCENTS, options);
         ranked.extend(unranked);
         ranked
-    })
-    .flatten();
+    };
+    let from_views = [
+        (ViewsFrom::Keyframes, options.retrieved_views),
+        (ViewsFrom::FreeSpace, options.free_space_views),
+    ]
+    .into_iter()
+    .flat_map(move |(from, count)| view_starts(from, count));
     // No pose of the search settles: the solver's own did not align (or only weakly), so
     // the network vouches for none of them as it does for the solver's. Each is checked
     // against every start and beside it (base room c3: two poses 21 and 40 cm off, a copy

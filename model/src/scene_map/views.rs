@@ -1,13 +1,14 @@
 //! Thumbnails of the map seen from many directions, for queries whose network poses are all
-//! far off (a camera looking where the capture did not). At each keyframe's position the map
+//! far off (a camera looking where the capture did not). At each keyframe's position, and at
+//! positions across the room's free space ([`free_positions`]), the map
 //! is rendered, upright, in every direction of a yaw and pitch grid at 32x24 pixels; a query
 //! is shrunk to the same pinhole camera and compared with each by normalized correlation over
 //! the pixels both show. The best views are then moved and turned, still on thumbnails,
 //! to where their rendered view correlates best ([`climb`]), and become rough starts for
 //! [`super::relocalize`]; the verdict still decides.
 //!
-//! The views are built once per map, on first use: at most 144 per keyframe, 768 bytes
-//! each (5.8 MB for base room a3's 7616 views).
+//! The views are built once per map, on first use: at most 144 per position, 768 bytes
+//! each (5.8 MB for base room a3's 7616 views from its keyframes alone).
 
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
@@ -38,39 +39,46 @@ const MIN_OVERLAP: usize = 250;
 const DISTINCT_M: f64 = 0.2;
 const DISTINCT_DEG: f64 = 20.0;
 
-/// The map rendered from the keyframes' positions in every direction of the grid.
+/// Where a view of the bank was rendered from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum ViewsFrom {
+    /// The keyframes' positions.
+    Keyframes,
+    /// Positions across the room's free space ([`free_positions`]).
+    FreeSpace,
+}
+
+/// The map rendered from the keyframes' positions and from positions across the room's
+/// free space, in every direction of the grid.
 #[derive(Debug, Clone)]
 pub(crate) struct ViewBank {
     poses: Vec<WorldToCamera>,
     /// Per view, `WIDTH * HEIGHT` brightness values; 0 where no map point is seen.
     pixels: Vec<u8>,
+    /// The views from the keyframes' positions come first, this many of them.
+    from_keyframes: usize,
 }
 
 impl ViewBank {
     /// The most memory the views of a map with `keyframes` keyframes take.
     pub(crate) fn max_bytes(keyframes: usize) -> usize {
         let per_view = WIDTH * HEIGHT + std::mem::size_of::<WorldToCamera>();
-        keyframes * YAW_STEPS * PITCHES_DEG.len() * per_view
+        (keyframes + MAX_FREE_POSITIONS) * YAW_STEPS * PITCHES_DEG.len() * per_view
     }
 
     pub(crate) fn render(map: &SceneMap) -> ViewBank {
         let camera_to_world: Vec<Matrix3<f64>> =
             map.keyframes.iter().map(|k| k.rotation.transpose()).collect();
         let up = upright(&camera_to_world);
-        let poses: Vec<WorldToCamera> =
-            map.keyframes.iter().flat_map(|keyframe| grid_poses(keyframe.centre(), up)).collect();
-        let stride = point_stride(map);
-        let views: Vec<Vec<u8>> = poses.par_iter().map(|pose| render(map, pose, stride)).collect();
-        let (poses, pixels) = poses
-            .into_iter()
-            .zip(views)
-            .filter(|(_, view)| view.iter().filter(|&&p| p > 0).count() >= MIN_OVERLAP)
-            .fold((Vec::new(), Vec::new()), |(mut poses, mut pixels), (pose, view)| {
-                poses.push(pose);
-                pixels.extend(view);
-                (poses, pixels)
-            });
-        ViewBank { poses, pixels }
+        let keyframes: Vec<Vector3<f64>> = map.keyframes.iter().map(|k| k.centre()).collect();
+        let (poses, pixels) = rendered(map, &keyframes, up);
+        let from_keyframes = poses.len();
+        let (free_poses, free_pixels) = rendered(map, &free_positions(map, &keyframes, up), up);
+        ViewBank {
+            poses: [poses, free_poses].concat(),
+            pixels: [pixels, free_pixels].concat(),
+            from_keyframes,
+        }
     }
 
     /// Rough poses for `image` (intrinsics `k`): the `count` views that correlate best with
@@ -82,15 +90,26 @@ impl ViewBank {
         map: &SceneMap,
         image: &GrayImage,
         k: &Intrinsics,
+        from: ViewsFrom,
         count: usize,
         out_of_time: &(dyn Fn() -> bool + Sync),
     ) -> Vec<WorldToCamera> {
         let Some(query) = thumbnail(image, k) else { return Vec::new() };
-        let mut scored: Vec<(f64, usize)> = self
-            .pixels
+        let first = match from {
+            ViewsFrom::Keyframes => 0,
+            ViewsFrom::FreeSpace => self.from_keyframes,
+        };
+        let last = match from {
+            ViewsFrom::Keyframes => self.from_keyframes,
+            ViewsFrom::FreeSpace => self.poses.len(),
+        };
+        let mut scored: Vec<(f64, usize)> = self.pixels
+            [first * WIDTH * HEIGHT..last * WIDTH * HEIGHT]
             .par_chunks(WIDTH * HEIGHT)
             .enumerate()
-            .filter_map(|(index, view)| masked_correlation(view, &query).map(|c| (c, index)))
+            .filter_map(|(index, view)| {
+                masked_correlation(view, &query).map(|c| (c, first + index))
+            })
             .collect();
         // Best first; ties keep the bank's order, so the result does not depend on threads.
         scored.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
@@ -163,6 +182,124 @@ fn climb(
         }
     }
     (best, pose)
+}
+
+/// The map seen from every direction of the grid at each of `positions`, the views that show
+/// too little of it left out: their poses and pixels.
+fn rendered(
+    map: &SceneMap,
+    positions: &[Vector3<f64>],
+    up: Vector3<f64>,
+) -> (Vec<WorldToCamera>, Vec<u8>) {
+    let poses: Vec<WorldToCamera> =
+        positions.iter().flat_map(|&centre| grid_poses(centre, up)).collect();
+    let stride = point_stride(map);
+    let views: Vec<Vec<u8>> = poses.par_iter().map(|pose| render(map, pose, stride)).collect();
+    poses
+        .into_iter()
+        .zip(views)
+        .filter(|(_, view)| view.iter().filter(|&&p| p > 0).count() >= MIN_OVERLAP)
+        .fold((Vec::new(), Vec::new()), |(mut poses, mut pixels), (pose, view)| {
+            poses.push(pose);
+            pixels.extend(view);
+            (poses, pixels)
+        })
+}
+
+/// Most positions in the map's free space that views are rendered from besides the
+/// keyframes' ([`free_positions`]), and the grid's spacing before it is widened to fit.
+const MAX_FREE_POSITIONS: usize = 64;
+const FREE_STEP_M: f64 = 0.5;
+/// A free position is at least this far from every map point (metres).
+const CLEARANCE_M: f64 = 0.4;
+
+/// Camera positions across the room besides the keyframes': a level grid at the keyframes'
+/// median height, inside the map's extent, clear of its points and not beside a keyframe,
+/// widened until at most [`MAX_FREE_POSITIONS`] remain. A test path can run a metre or two
+/// from every training camera, looking where none looked (base room a2's lost views 60-66:
+/// 1.0-1.8 m from the nearest keyframe, no training frame within 30 deg of their direction,
+/// yet from their true poses they align at 0.62-0.74), too far for a view from a keyframe
+/// to climb to.
+fn free_positions(
+    map: &SceneMap,
+    keyframes: &[Vector3<f64>],
+    up: Vector3<f64>,
+) -> Vec<Vector3<f64>> {
+    if keyframes.is_empty() || map.points.is_empty() {
+        return Vec::new();
+    }
+    let (across, along) = level_axes(&up);
+    let mut heights: Vec<f64> = keyframes.iter().map(|c| c.dot(&up)).collect();
+    heights.sort_by(f64::total_cmp);
+    let height = heights[heights.len() / 2];
+    let points: Vec<Vector3<f64>> = map
+        .points
+        .iter()
+        .map(|p| Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
+        .collect();
+    // The map's extent in the level plane, its outermost thousandth of points left out (a
+    // plain wall holds few points: base room c2's far wall is beyond 99 % of them).
+    let extent = |axis: &Vector3<f64>| {
+        let mut values: Vec<f64> = points.iter().map(|p| p.dot(axis)).collect();
+        values.sort_by(f64::total_cmp);
+        let at = |share: f64| values[((values.len() - 1) as f64 * share) as usize];
+        (at(0.001) + CLEARANCE_M, at(0.999) - CLEARANCE_M)
+    };
+    let (a_range, b_range) = (extent(&across), extent(&along));
+    let occupied = Occupancy::new(&points, CLEARANCE_M);
+    let mut step = FREE_STEP_M;
+    loop {
+        let mut positions = Vec::new();
+        let steps = |(low, high): (f64, f64)| ((high - low) / step).floor().max(-1.0) as i64 + 1;
+        for i in 0..steps(a_range) {
+            for j in 0..steps(b_range) {
+                let centre = across * (a_range.0 + i as f64 * step)
+                    + along * (b_range.0 + j as f64 * step)
+                    + up * height;
+                let beside_keyframe = keyframes.iter().any(|k| (k - centre).norm() < step / 2.0);
+                if !beside_keyframe && occupied.clear(&points, &centre) {
+                    positions.push(centre);
+                }
+            }
+        }
+        if positions.len() <= MAX_FREE_POSITIONS {
+            return positions;
+        }
+        step *= 1.25;
+    }
+}
+
+/// The map's points binned in cubes of the clearance's size, to ask whether a position is
+/// clear of all of them.
+struct Occupancy {
+    size: f64,
+    cells: std::collections::HashMap<[i64; 3], Vec<usize>>,
+}
+
+impl Occupancy {
+    fn new(points: &[Vector3<f64>], size: f64) -> Occupancy {
+        let mut cells: std::collections::HashMap<[i64; 3], Vec<usize>> =
+            std::collections::HashMap::new();
+        for (index, point) in points.iter().enumerate() {
+            cells.entry(Self::cell(point, size)).or_default().push(index);
+        }
+        Occupancy { size, cells }
+    }
+
+    fn cell(point: &Vector3<f64>, size: f64) -> [i64; 3] {
+        [0, 1, 2].map(|axis| (point[axis] / size).floor() as i64)
+    }
+
+    /// Whether no point is within the clearance of `centre`.
+    fn clear(&self, points: &[Vector3<f64>], centre: &Vector3<f64>) -> bool {
+        let [x, y, z] = Self::cell(centre, self.size);
+        let neighbours = (-1..=1)
+            .flat_map(|i| (-1..=1).flat_map(move |j| (-1..=1).map(move |k| [x + i, y + j, z + k])));
+        neighbours
+            .filter_map(|cell| self.cells.get(&cell))
+            .flatten()
+            .all(|&index| (points[index] - centre).norm() >= self.size)
+    }
 }
 
 /// Every how many map points a view projects ([`POINTS_PER_VIEW`] at most).
@@ -282,4 +419,66 @@ fn masked_correlation(view: &[u8], query: &[f32]) -> Option<f64> {
     let count = n as f64;
     let (va, vb) = (saa - sa * sa / count, sbb - sb * sb / count);
     (va > 1e-6 && vb > 1e-6).then(|| (sab - sa * sb / count) / (va * vb).sqrt())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The points of a box room's walls, floor and ceiling (6 x 4 x 2.5 m), every 5 cm.
+    fn box_room() -> SceneMap {
+        let (size, step) = ([6.0f32, 4.0, 2.5], 0.05);
+        let mut points = Vec::new();
+        for axis in 0..3 {
+            let (u, v) = ((axis + 1) % 3, (axis + 2) % 3);
+            for i in 0..=(size[u] / step) as usize {
+                for j in 0..=(size[v] / step) as usize {
+                    for side in [0.0, size[axis]] {
+                        let mut p = [0.0; 3];
+                        (p[axis], p[u], p[v]) = (side, i as f32 * step, j as f32 * step);
+                        points.push(p);
+                    }
+                }
+            }
+        }
+        let n = points.len();
+        SceneMap {
+            points,
+            intensity: vec![128; n],
+            intensity_coarse: Vec::new(),
+            detail: vec![128; n],
+            detail_repeatable: Vec::new(),
+            focal_px: 100.0,
+            keyframes: Vec::new(),
+            wrong_pose_correlation: None,
+            features: Vec::new(),
+            views: Default::default(),
+        }
+    }
+
+    #[test]
+    fn free_positions_fill_the_room_clear_of_its_surfaces_and_its_keyframes() {
+        let map = box_room();
+        let keyframes = [Vector3::new(1.5, 2.0, 1.4), Vector3::new(2.0, 2.0, 1.6)];
+        let positions = free_positions(&map, &keyframes, Vector3::z());
+        assert!(positions.len() >= 20 && positions.len() <= MAX_FREE_POSITIONS, "{positions:?}");
+        for p in &positions {
+            let nearest = map
+                .points
+                .iter()
+                .map(|q| {
+                    (Vector3::new(f64::from(q[0]), f64::from(q[1]), f64::from(q[2])) - p).norm()
+                })
+                .fold(f64::INFINITY, f64::min);
+            assert!(nearest >= CLEARANCE_M, "{p:?} is {nearest:.2} m from a wall");
+            assert!(keyframes.iter().all(|k| (k - p).norm() >= FREE_STEP_M / 2.0), "{p:?}");
+            // At the keyframes' median height (the higher of two).
+            assert!((p.z - 1.6).abs() < 1e-9, "{p:?}");
+        }
+        // The far end of the room, 4 m from both keyframes, has a position within a step.
+        let far_end = Vector3::new(5.4, 2.0, 1.6);
+        assert!(positions.iter().any(|p| (p - far_end).norm() < FREE_STEP_M), "{positions:?}");
+        // No keyframes, no points: none.
+        assert!(free_positions(&map, &[], Vector3::z()).is_empty());
+    }
 }

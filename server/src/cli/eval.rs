@@ -48,6 +48,10 @@ pub struct EvalArgs {
     /// the service's, 48; 0: none, as before they existed).
     #[arg(long)]
     retrieved_views: Option<usize>,
+    /// Views of the scene map from positions across the room, tried after the keyframes'
+    /// (default: the service's, 24; 0: none, as before they existed).
+    #[arg(long)]
+    free_space_views: Option<usize>,
     /// Milliseconds per frame, from the decoded image, after which the search against the
     /// map starts nothing new (as the service's `--localize-budget-ms`); default: none.
     #[arg(long)]
@@ -85,6 +89,9 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
     }
     if let Some(views) = args.retrieved_views {
         options.alignment.retrieved_views = views;
+    }
+    if let Some(views) = args.free_space_views {
+        options.alignment.free_space_views = views;
     }
     options.time_budget_ms = args.time_budget_ms;
     let mut localized = 0;
