@@ -10,6 +10,8 @@
 //! The views are built once per map, on first use: at most 144 per position, 768 bytes
 //! each (5.8 MB for base room a3's 7616 views from its keyframes alone).
 
+use std::collections::HashMap;
+
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
@@ -95,13 +97,9 @@ impl ViewBank {
         out_of_time: &(dyn Fn() -> bool + Sync),
     ) -> Vec<WorldToCamera> {
         let Some(query) = thumbnail(image, k) else { return Vec::new() };
-        let first = match from {
-            ViewsFrom::Keyframes => 0,
-            ViewsFrom::FreeSpace => self.from_keyframes,
-        };
-        let last = match from {
-            ViewsFrom::Keyframes => self.from_keyframes,
-            ViewsFrom::FreeSpace => self.poses.len(),
+        let (first, last) = match from {
+            ViewsFrom::Keyframes => (0, self.from_keyframes),
+            ViewsFrom::FreeSpace => (self.from_keyframes, self.poses.len()),
         };
         let mut scored: Vec<(f64, usize)> = self.pixels
             [first * WIDTH * HEIGHT..last * WIDTH * HEIGHT]
@@ -257,7 +255,7 @@ fn free_positions(
                     + along * (b_range.0 + j as f64 * step)
                     + up * height;
                 let beside_keyframe = keyframes.iter().any(|k| (k - centre).norm() < step / 2.0);
-                if !beside_keyframe && occupied.clear(&points, &centre) {
+                if !beside_keyframe && occupied.clear(&centre) {
                     positions.push(centre);
                 }
             }
@@ -273,15 +271,14 @@ fn free_positions(
 /// clear of all of them.
 struct Occupancy {
     size: f64,
-    cells: std::collections::HashMap<[i64; 3], Vec<usize>>,
+    cells: HashMap<[i64; 3], Vec<Vector3<f64>>>,
 }
 
 impl Occupancy {
     fn new(points: &[Vector3<f64>], size: f64) -> Occupancy {
-        let mut cells: std::collections::HashMap<[i64; 3], Vec<usize>> =
-            std::collections::HashMap::new();
-        for (index, point) in points.iter().enumerate() {
-            cells.entry(Self::cell(point, size)).or_default().push(index);
+        let mut cells: HashMap<[i64; 3], Vec<Vector3<f64>>> = HashMap::new();
+        for point in points {
+            cells.entry(Self::cell(point, size)).or_default().push(*point);
         }
         Occupancy { size, cells }
     }
@@ -291,14 +288,14 @@ impl Occupancy {
     }
 
     /// Whether no point is within the clearance of `centre`.
-    fn clear(&self, points: &[Vector3<f64>], centre: &Vector3<f64>) -> bool {
+    fn clear(&self, centre: &Vector3<f64>) -> bool {
         let [x, y, z] = Self::cell(centre, self.size);
         let neighbours = (-1..=1)
             .flat_map(|i| (-1..=1).flat_map(move |j| (-1..=1).map(move |k| [x + i, y + j, z + k])));
         neighbours
             .filter_map(|cell| self.cells.get(&cell))
             .flatten()
-            .all(|&index| (points[index] - centre).norm() >= self.size)
+            .all(|point| (point - centre).norm() >= self.size)
     }
 }
 
