@@ -581,12 +581,25 @@ fn a_pose_the_solver_missed_is_found_among_the_other_hypotheses_within_the_time_
     assert_eq!(within, error);
 }
 
-/// A wall at z = 4 m, 16 m wide and 3 m high, of 5 cm squares of random brightness; with
-/// `period` the pattern repeats every that many squares along x (wallpaper), else never.
-fn wall_brightness(x: f64, y: f64, period: Option<i64>) -> f32 {
+/// What the test wall shows: a wall at z = 4 m, 16 m wide and 3 m high, of 5 cm squares of
+/// random brightness.
+#[derive(Debug, Clone, Copy)]
+enum Wall {
+    /// Squares that never repeat.
+    Unique,
+    /// Wallpaper: the squares repeat every 10 along x (0.5 m).
+    Wallpaper,
+    /// The wallpaper with a picture on it, 0.6 m square, whose squares do not repeat.
+    WallpaperWithPicture,
+}
+
+fn wall_brightness(x: f64, y: f64, wall: Wall) -> f32 {
     let (mut column, row) = ((x / 0.05).floor() as i64, (y / 0.05).floor() as i64);
-    if let Some(period) = period {
-        column = column.rem_euclid(period);
+    let on_picture = (0.4..1.0).contains(&x) && (-0.7..-0.1).contains(&y);
+    match wall {
+        Wall::Wallpaper => column = column.rem_euclid(10),
+        Wall::WallpaperWithPicture if !on_picture => column = column.rem_euclid(10),
+        _ => {}
     }
     let hash = (column.wrapping_mul(73_856_093) ^ row.wrapping_mul(19_349_663)) as u64;
     let mixed = hash.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40;
@@ -594,20 +607,20 @@ fn wall_brightness(x: f64, y: f64, period: Option<i64>) -> f32 {
 }
 
 /// The wall seen by an upright camera at `(x, 0, 0)` looking along +z.
-fn wall_view(x: f64, k: &Intrinsics, period: Option<i64>) -> image::RgbImage {
+fn wall_view(x: f64, k: &Intrinsics, wall: Wall) -> image::RgbImage {
     image::RgbImage::from_fn(320, 240, |u, v| {
         let (dx, dy) = ((u as f64 - k.cx) / k.fx, (v as f64 - k.cy) / k.fy);
-        let value = (255.0 * wall_brightness(x + 4.0 * dx, 4.0 * dy, period)).round() as u8;
+        let value = (255.0 * wall_brightness(x + 4.0 * dx, 4.0 * dy, wall)).round() as u8;
         image::Rgb([value; 3])
     })
 }
 
 /// The wall's map: a point every 2 cm, its detail taken from a view straight at it (one
 /// camera every 2 m along the wall).
-fn wall_map(k: &Intrinsics, period: Option<i64>) -> SceneMap {
+fn wall_map(k: &Intrinsics, wall: Wall) -> SceneMap {
     let views: Vec<GrayImage> = (-4..=4)
         .map(|c| {
-            let view = GrayImage::from_rgb(&wall_view(f64::from(c) * 2.0, k, period));
+            let view = GrayImage::from_rgb(&wall_view(f64::from(c) * 2.0, k, wall));
             ofvl_model::scene_map::detail_image(&view)
         })
         .collect();
@@ -630,7 +643,7 @@ fn wall_map(k: &Intrinsics, period: Option<i64>) -> SceneMap {
             let detail = &views[(camera + 4.0) as usize];
             let (u, v) = (k.fx * (x - 2.0 * camera) / 4.0 + k.cx, k.fy * y / 4.0 + k.cy);
             map.points.push([x as f32, y as f32, 4.0]);
-            map.intensity.push((255.0 * wall_brightness(x, y, period)).round() as u8);
+            map.intensity.push((255.0 * wall_brightness(x, y, wall)).round() as u8);
             let d = detail.bilinear(u as f32, v as f32);
             map.detail.push((128.0 + 254.0 * d).round().clamp(0.0, 255.0) as u8);
         }
@@ -652,9 +665,9 @@ fn a_view_of_wallpaper_that_repeats_is_ambiguous() {
     ));
     let hypotheses = std::slice::from_ref(&hypothesis);
     let support = Support { hypotheses, ..Support::default() };
-    let align_view = |period, support: &Support<'_>| {
-        let map = wall_map(&k, period);
-        let image = GrayImage::from_rgb(&wall_view(0.2, &k, period));
+    let align_view = |wall, support: &Support<'_>| {
+        let map = wall_map(&k, wall);
+        let image = GrayImage::from_rgb(&wall_view(0.2, &k, wall));
         let query = Query::new(&map, &image, &k, &options).unwrap();
         relocalize(&map, &query, support, None, &options).unwrap()
     };
@@ -662,7 +675,7 @@ fn a_view_of_wallpaper_that_repeats_is_ambiguous() {
     // A wall that never repeats: the pose is found and trusted (one plane seen head-on
     // leaves a shift along it and a turn about the other axis nearly interchangeable, so
     // centimetres, not millimetres).
-    let unique = align_view(None, &support);
+    let unique = align_view(Wall::Unique, &support);
     assert!(unique.trusted(), "{unique:?}");
     let error = pose_error(&camera_to_world(&unique.pose), &camera_to_world(&truth));
     assert!(error.translation_m < 0.04 && error.rotation_deg < 0.5, "{error:?}");
@@ -671,22 +684,29 @@ fn a_view_of_wallpaper_that_repeats_is_ambiguous() {
     // So too when the search's pose is near the solver's and scores high: a pose found by
     // the search is always looked beside, never settled at once.
     let near_solver = Support { solver: Some(&hypothesis), hypotheses, ..Support::default() };
-    for support in [support, near_solver] {
-        let repeating = align_view(Some(10), &support);
+    for support in [&support, &near_solver] {
+        let repeating = align_view(Wall::Wallpaper, support);
         assert!(repeating.passes(), "{repeating:?}");
         let rival = repeating.rival.expect("a copy a period along");
         let periods = rival.distance_m / 0.5;
         assert!(periods > 0.5 && (periods - periods.round()).abs() < 0.1, "{rival:?}");
         assert!(!repeating.trusted());
     }
+
+    // A picture on the wallpaper: the copies a period along match the stripes but not the
+    // picture's region of the view, and the pose that matches the whole view is trusted.
+    let pictured = align_view(Wall::WallpaperWithPicture, &support);
+    assert!(pictured.trusted(), "{pictured:?}");
+    let error = pose_error(&camera_to_world(&pictured.pose), &camera_to_world(&truth));
+    assert!(error.translation_m < 0.04 && error.rotation_deg < 0.5, "{error:?}");
 }
 
 #[test]
 fn a_weak_pass_near_the_solvers_pose_competes_with_the_search() {
     let k = Intrinsics { fx: 262.0, fy: 262.0, cx: 159.5, cy: 119.5 };
     let options = AlignmentOptions::default();
-    let map = wall_map(&k, None);
-    let image = GrayImage::from_rgb(&wall_view(0.2, &k, None));
+    let map = wall_map(&k, Wall::Unique);
+    let image = GrayImage::from_rgb(&wall_view(0.2, &k, Wall::Unique));
     let query = Query::new(&map, &image, &k, &options).unwrap();
     let at = |x: f64| WorldToCamera::from_camera_to_world(&Isometry3::translation(x, 0.0, 0.0));
     let truth = at(0.2);
@@ -695,6 +715,7 @@ fn a_weak_pass_near_the_solvers_pose_competes_with_the_search() {
     let weak_at = |pose: WorldToCamera| Alignment {
         pose,
         correlation: 0.26,
+        worst_region: 0.26,
         required: 0.25,
         points: 20_000,
         agreeing: None,
@@ -735,8 +756,8 @@ fn the_truth_beside_a_refused_pose_of_the_search_is_found() {
     let k = Intrinsics { fx: 262.0, fy: 262.0, cx: 159.5, cy: 119.5 };
     let options =
         AlignmentOptions { retrieved_views: 0, free_space_views: 0, ..Default::default() };
-    let map = wall_map(&k, None);
-    let image = GrayImage::from_rgb(&wall_view(0.2, &k, None));
+    let map = wall_map(&k, Wall::Unique);
+    let image = GrayImage::from_rgb(&wall_view(0.2, &k, Wall::Unique));
     let query = Query::new(&map, &image, &k, &options).unwrap();
     let at = |x: f64| WorldToCamera::from_camera_to_world(&Isometry3::translation(x, 0.0, 0.0));
     // The only start, 1.2 m along the wall from the truth: farther than its search turns
@@ -760,12 +781,12 @@ fn wrong_poses_match_well_only_where_the_wallpaper_repeats() {
     let k = Intrinsics { fx: 262.0, fy: 262.0, cx: 159.5, cy: 119.5 };
     let options = AlignmentOptions::default();
     let truth = WorldToCamera::from_camera_to_world(&Isometry3::translation(0.2, 0.0, 0.0));
-    let wrong = |period| {
-        let map = wall_map(&k, period);
-        let image = GrayImage::from_rgb(&wall_view(0.2, &k, period));
+    let wrong = |wall| {
+        let map = wall_map(&k, wall);
+        let image = GrayImage::from_rgb(&wall_view(0.2, &k, wall));
         wrong_pose_correlation(&map, &image, &k, &truth, &options).expect("descents in view")
     };
-    let (unique, repeating) = (wrong(None), wrong(Some(10)));
+    let (unique, repeating) = (wrong(Wall::Unique), wrong(Wall::Wallpaper));
     // Some descent lands away from the truth on the unique wall too (a shift along it and
     // a turn are nearly interchangeable), but it does not match.
     assert!(unique > -1.0, "{unique}");

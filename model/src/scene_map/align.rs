@@ -163,6 +163,9 @@ pub struct Alignment {
     /// off by more than a pixel or two in some part of the view (a pose that fits one wall
     /// but not the rest), mostly above 0.25 when it is right (docs/scene-map.md).
     pub correlation: f64,
+    /// The lowest of the same regions' correlations: a copy of the view along a wallpaper's
+    /// stripes matches the stripes, but not the picture hung on them ([`answer`]).
+    pub worst_region: f64,
     /// The threshold that applies to this alignment (near its start or not).
     pub required: f64,
     /// Visible map points at the finest level.
@@ -474,9 +477,14 @@ fn fit_brightness(pairs: &[(f64, f64)]) -> (f64, f64) {
     (gain, mi - gain * mm)
 }
 
-/// The lower quartile over image regions of the correlation between the visible map points'
-/// detail and the image's (regions with fewer than 30 points are left out).
-fn region_correlation(map: &SceneMap, detail: &GrayImage, visible: &[(usize, f32, f32)]) -> f64 {
+/// The lower quartile and the lowest over image regions of the correlation between the
+/// visible map points' detail and the image's (regions with fewer than 30 points are left
+/// out; 0 for a view with none).
+fn region_correlation(
+    map: &SceneMap,
+    detail: &GrayImage,
+    visible: &[(usize, f32, f32)],
+) -> (f64, f64) {
     let (w, h) = (detail.width as f32, detail.height as f32);
     let mut regions = vec![Vec::new(); REGIONS * REGIONS];
     for &(i, u, v) in visible.iter().filter(|(i, ..)| map.counts_in_verdict(*i)) {
@@ -488,7 +496,8 @@ fn region_correlation(map: &SceneMap, detail: &GrayImage, visible: &[(usize, f32
     let mut by_region: Vec<f64> =
         regions.iter().filter(|r| r.len() >= 30).map(|r| correlation(r)).collect();
     by_region.sort_by(f64::total_cmp);
-    by_region.get(by_region.len() / 4).copied().unwrap_or(0.0)
+    let quartile = by_region.get(by_region.len() / 4).copied().unwrap_or(0.0);
+    (quartile, by_region.first().copied().unwrap_or(0.0))
 }
 
 /// Pearson correlation of the pairs (0 when either side is constant).
@@ -958,7 +967,8 @@ pub(super) fn rough_descent(
 /// The answer among aligned poses: the passing one of highest correlation, with a rival
 /// when a distinct pose passes too within [`AlignmentOptions::rival_ratio`] of it (a ratio
 /// test: one match clearly better), unless the query's matched corners single out one of
-/// those poses ([`singled_out`]); when none passes, the best match, for the report.
+/// those poses ([`singled_out`]) or only one matches in every region of the view
+/// ([`whole_view`]); when none passes, the best match, for the report.
 fn answer(aligned: &[Alignment], options: &AlignmentOptions) -> Option<Alignment> {
     let by_correlation = |a: &&Alignment, b: &&Alignment| a.correlation.total_cmp(&b.correlation);
     let Some(best) = aligned.iter().filter(|a| a.passes()).max_by(by_correlation) else {
@@ -974,7 +984,8 @@ fn answer(aligned: &[Alignment], options: &AlignmentOptions) -> Option<Alignment
             distance_m: other.pose.difference(&best.pose).translation_m,
         })
     });
-    match rival.and(singled_out(&contenders, options)) {
+    let chosen = singled_out(&contenders, options).or_else(|| whole_view(&contenders, options));
+    match rival.and(chosen) {
         Some(chosen) => Some(Alignment { rival: None, ..*chosen }),
         None => Some(Alignment { rival, ..*best }),
     }
@@ -1003,6 +1014,34 @@ fn singled_out<'a>(
         .max_by(|a, b| a.correlation.total_cmp(&b.correlation))
         .copied()
 }
+
+/// Of poses that match the image about equally well, the one (the best match of those near
+/// it) whose every region matches as well as its threshold asks of the quartile, where every
+/// distinct one has a region at least [`WORST_REGION_MARGIN`] worse: a copy of the view one
+/// stripe of a wallpaper along matches the stripes but not the picture on them. Base room
+/// a0's right poses, lowest regions 0.70-0.82, against copies 0.2-0.9 m along with 0.00-0.53
+/// in the picture's region; where the map holds no picture in view, the copies' lowest
+/// regions are within 0.05 of the truth's, and the view stays ambiguous (docs/scene-map.md).
+fn whole_view<'a>(
+    contenders: &[&'a Alignment],
+    options: &AlignmentOptions,
+) -> Option<&'a Alignment> {
+    contenders
+        .iter()
+        .filter(|chosen| {
+            chosen.worst_region >= chosen.required
+                && contenders.iter().all(|other| {
+                    !options.distinct(&other.pose, &chosen.pose)
+                        || other.worst_region + WORST_REGION_MARGIN <= chosen.worst_region
+                })
+        })
+        .max_by(|a, b| a.correlation.total_cmp(&b.correlation))
+        .copied()
+}
+
+/// How much worse than a pose's lowest region a distinct pose's must be for [`whole_view`]
+/// to single the pose out.
+const WORST_REGION_MARGIN: f64 = 0.2;
 
 /// Fewest matched corners agreeing with a pose for them to single it out ([`singled_out`]).
 /// Fewer than a matched pose needs (15): the margin over the copy carries the evidence, and
@@ -1064,18 +1103,22 @@ fn descend_below(
         pose = descend_level(map, level, pose, min_points(options, depth), 1, options)?;
     }
     let finest = evaluate(map, &levels[0], &pose, (1.0, 0.0), None, 1);
-    (finest.points >= options.min_points).then(|| Alignment {
-        pose,
-        correlation: region_correlation(map, &query.detail, &finest.visible),
-        // Set by the caller, which knows the poses the network supports; until then the
-        // strictest.
-        required: options.min_correlation_far,
-        points: finest.points,
-        agreeing: None,
-        required_points: options.min_points_far.max(options.min_points),
-        near_solver: false,
-        rival: None,
-        cut_short: false,
+    (finest.points >= options.min_points).then(|| {
+        let (correlation, worst_region) = region_correlation(map, &query.detail, &finest.visible);
+        Alignment {
+            pose,
+            correlation,
+            worst_region,
+            // Set by the caller, which knows the poses the network supports; until then the
+            // strictest.
+            required: options.min_correlation_far,
+            points: finest.points,
+            agreeing: None,
+            required_points: options.min_points_far.max(options.min_points),
+            near_solver: false,
+            rival: None,
+            cut_short: false,
+        }
     })
 }
 
@@ -1153,6 +1196,7 @@ mod tests {
         Alignment {
             pose: WorldToCamera { translation: Vector3::new(x, 0.0, 0.0), ..Default::default() },
             correlation,
+            worst_region: correlation,
             required: 0.25,
             points: 5000,
             agreeing: None,
@@ -1246,6 +1290,27 @@ mod tests {
         // Without a rival the best match answers, however few corners agree with it.
         let alone = answer(&[agreeing(0.0, 0.8, 0), agreeing(0.02, 0.75, 40)]);
         assert_eq!((alone.pose, alone.rival), (at(0.0, 0.0).pose, None));
+    }
+
+    #[test]
+    fn a_pose_whose_whole_view_matches_is_chosen_over_a_copy_that_misses_a_region() {
+        let options = AlignmentOptions::default();
+        let answer = |aligned: &[Alignment]| answer(aligned, &options).unwrap();
+        let worst = |x, correlation, worst_region| Alignment { worst_region, ..at(x, correlation) };
+        // The copy scores a little better over most regions, but one region (the picture on
+        // the wallpaper) does not match it.
+        let chosen = answer(&[worst(0.0, 0.8, 0.7), worst(0.3, 0.85, 0.1)]);
+        assert_eq!((chosen.pose, chosen.rival), (at(0.0, 0.0).pose, None));
+        for pair in [
+            // Both fit every region about as well: ambiguous as before.
+            [worst(0.0, 0.8, 0.7), worst(0.3, 0.85, 0.55)],
+            // The better region is still under the pose's threshold (0.25).
+            [worst(0.0, 0.8, 0.24), worst(0.3, 0.85, -0.2)],
+        ] {
+            let ambiguous = answer(&pair);
+            assert_eq!(ambiguous.pose, at(0.3, 0.0).pose);
+            assert!(ambiguous.rival.is_some());
+        }
     }
 
     #[test]
