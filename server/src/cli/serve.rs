@@ -49,9 +49,10 @@ pub struct ServeArgs {
     max_body_mb: usize,
     /// Milliseconds per image after which a localization's search against the map starts
     /// nothing new (`out_of_time`); a request's `budget_ms` may ask for less. The default
-    /// is above the slowest frame of the base rooms' evaluations (13.9 s on 2 cores): it
-    /// bounds a pathological search, not the usual one.
-    #[arg(long, env = "OFVL_LOCALIZE_BUDGET_MS", default_value_t = 20_000,
+    /// is above the slowest searched frame measured alone on 2 cores (18.8 s, base room a2
+    /// with the views from across the room): it bounds a pathological search, not the
+    /// usual one.
+    #[arg(long, env = "OFVL_LOCALIZE_BUDGET_MS", default_value_t = 30_000,
           value_parser = clap::value_parser!(u64).range(1..))]
     localize_budget_ms: u64,
     /// Memory for cached scene networks, in MiB of scene blobs.

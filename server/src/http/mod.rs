@@ -52,7 +52,7 @@ impl Default for Limits {
         Limits {
             max_body_bytes: 512 << 20,
             request_timeout: Duration::from_secs(120),
-            localize_budget_ms: 20_000,
+            localize_budget_ms: 30_000,
         }
     }
 }
