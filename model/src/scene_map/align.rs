@@ -1020,8 +1020,8 @@ fn singled_out<'a>(
 /// distinct one has a region at least [`WORST_REGION_MARGIN`] worse: a copy of the view one
 /// stripe of a wallpaper along matches the stripes but not the picture on them. Base room
 /// a0's right poses, lowest regions 0.70-0.82, against copies 0.2-0.9 m along with 0.00-0.53
-/// in the picture's region; where the map holds no picture in view, the copies' lowest
-/// regions are within 0.05 of the truth's, and the view stays ambiguous (docs/scene-map.md).
+/// in the picture's region; where the map holds no picture in view, some copy's lowest
+/// region is within 0.05 of the truth's, and the view stays ambiguous (docs/scene-map.md).
 fn whole_view<'a>(
     contenders: &[&'a Alignment],
     options: &AlignmentOptions,
