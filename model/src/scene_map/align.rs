@@ -370,7 +370,7 @@ fn evaluate(
         .enumerate()
         .flat_map_iter(|(chunk, points)| {
             points.iter().enumerate().step_by(stride).filter_map(move |(offset, p)| {
-                let world = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                let world = Vector3::from(*p).cast::<f64>();
                 let c = pose.rotation * world + pose.translation;
                 if c.z < 0.1 {
                     return None;
@@ -1002,17 +1002,12 @@ fn singled_out<'a>(
     options: &AlignmentOptions,
 ) -> Option<&'a Alignment> {
     let agreeing = |a: &Alignment| a.agreeing.unwrap_or(0);
-    contenders
-        .iter()
-        .filter(|chosen| {
-            agreeing(chosen) >= MIN_AGREEING
-                && contenders.iter().all(|other| {
-                    !options.distinct(&other.pose, &chosen.pose)
-                        || agreeing(other) * AGREEING_MARGIN <= agreeing(chosen)
-                })
-        })
-        .max_by(|a, b| a.correlation.total_cmp(&b.correlation))
-        .copied()
+    standing_out(
+        contenders,
+        options,
+        |chosen| agreeing(chosen) >= MIN_AGREEING,
+        |chosen, other| agreeing(other) * AGREEING_MARGIN <= agreeing(chosen),
+    )
 }
 
 /// Of poses that match the image about equally well, the one (the best match of those near
@@ -1026,13 +1021,28 @@ fn whole_view<'a>(
     contenders: &[&'a Alignment],
     options: &AlignmentOptions,
 ) -> Option<&'a Alignment> {
+    standing_out(
+        contenders,
+        options,
+        |chosen| chosen.worst_region >= chosen.required,
+        |chosen, other| other.worst_region + WORST_REGION_MARGIN <= chosen.worst_region,
+    )
+}
+
+/// The best match of the contenders that `qualifies` and that `beats` every contender
+/// distinct from it ([`singled_out`], [`whole_view`]).
+fn standing_out<'a>(
+    contenders: &[&'a Alignment],
+    options: &AlignmentOptions,
+    qualifies: impl Fn(&Alignment) -> bool,
+    beats: impl Fn(&Alignment, &Alignment) -> bool,
+) -> Option<&'a Alignment> {
     contenders
         .iter()
         .filter(|chosen| {
-            chosen.worst_region >= chosen.required
+            qualifies(chosen)
                 && contenders.iter().all(|other| {
-                    !options.distinct(&other.pose, &chosen.pose)
-                        || other.worst_region + WORST_REGION_MARGIN <= chosen.worst_region
+                    !options.distinct(&other.pose, &chosen.pose) || beats(chosen, other)
                 })
         })
         .max_by(|a, b| a.correlation.total_cmp(&b.correlation))

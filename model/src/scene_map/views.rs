@@ -230,11 +230,8 @@ fn free_positions(
     let mut heights: Vec<f64> = keyframes.iter().map(|c| c.dot(&up)).collect();
     heights.sort_by(f64::total_cmp);
     let height = heights[heights.len() / 2];
-    let points: Vec<Vector3<f64>> = map
-        .points
-        .iter()
-        .map(|p| Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
-        .collect();
+    let points: Vec<Vector3<f64>> =
+        map.points.iter().map(|p| Vector3::from(*p).cast::<f64>()).collect();
     // The map's extent in the level plane, its outermost thousandth of points left out (a
     // plain wall holds few points: base room c2's far wall is beyond 99 % of them).
     let extent = |axis: &Vector3<f64>| {
@@ -342,7 +339,7 @@ fn render(map: &SceneMap, pose: &WorldToCamera, stride: usize) -> Vec<u8> {
         .zip(&map.intensity)
         .step_by(stride)
         .filter_map(|(p, &intensity)| {
-            let world = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            let world = Vector3::from(*p).cast::<f64>();
             let camera = pose.rotation * world + pose.translation;
             pixel_of(&camera).map(|pixel| (pixel, camera.z as f32, intensity))
         })
@@ -463,9 +460,7 @@ mod tests {
             let nearest = map
                 .points
                 .iter()
-                .map(|q| {
-                    (Vector3::new(f64::from(q[0]), f64::from(q[1]), f64::from(q[2])) - p).norm()
-                })
+                .map(|q| (Vector3::from(*q).cast::<f64>() - p).norm())
                 .fold(f64::INFINITY, f64::min);
             assert!(nearest >= CLEARANCE_M, "{p:?} is {nearest:.2} m from a wall");
             assert!(keyframes.iter().all(|k| (k - p).norm() >= FREE_STEP_M / 2.0), "{p:?}");
