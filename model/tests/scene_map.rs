@@ -770,10 +770,56 @@ fn the_truth_beside_a_refused_pose_of_the_search_is_found() {
     assert!(found.trusted() && found.required >= options.min_correlation_around, "{found:?}");
     let error = pose_error(&camera_to_world(&found.pose), &camera_to_world(&at(0.2)));
     assert!(error.translation_m < 0.04 && error.rotation_deg < 0.5, "{error:?}");
-    // Under a bar that no pose found around reaches, nothing the search found passes.
-    let unreachable = AlignmentOptions { min_correlation_around: 2.0, ..options.clone() };
+    // Under a bar that no pose found around reaches, nothing the search found passes (nor
+    // stands alone).
+    let unreachable = AlignmentOptions {
+        min_correlation_around: 2.0,
+        min_correlation_alone: 2.0,
+        ..options.clone()
+    };
     let refused = relocalize(&map, &query, &support, None, &unreachable).unwrap();
     assert!(!refused.passes(), "{refused:?}");
+}
+
+#[test]
+fn a_pose_most_descents_return_to_passes_where_nothing_else_matches_as_well() {
+    let k = Intrinsics { fx: 262.0, fy: 262.0, cx: 159.5, cy: 119.5 };
+    // Bars that no pose reaches, but the lowest: that of a pose that stands alone.
+    let options = AlignmentOptions {
+        retrieved_views: 0,
+        free_space_views: 0,
+        min_correlation_hypothesis: 2.0,
+        min_correlation_far: 2.0,
+        min_correlation_around: 2.0,
+        ..Default::default()
+    };
+    let at =
+        |x: f64, y: f64| WorldToCamera::from_camera_to_world(&Isometry3::translation(x, y, 0.0));
+    // Twelve of the network's hypotheses within 9 cm of a camera at (x, 0, 0).
+    let near = |x: f64| -> Vec<WorldToCamera> {
+        [-0.08, -0.04, 0.04, 0.08]
+            .into_iter()
+            .flat_map(|dx| [-0.04, 0.0, 0.04].map(|dy| at(x + dx, dy)))
+            .collect()
+    };
+    let relocalized = |wall, hypotheses: &[WorldToCamera]| {
+        let map = wall_map(&k, wall);
+        let image = GrayImage::from_rgb(&wall_view(0.2, &k, wall));
+        let query = Query::new(&map, &image, &k, &options).unwrap();
+        let support = Support { hypotheses, ..Support::default() };
+        relocalize(&map, &query, &support, None, &options).unwrap()
+    };
+    // A wall that never repeats: the descents come back to the truth, and nowhere else on
+    // the wall matches the view.
+    let unique = relocalized(Wall::Unique, &near(0.2));
+    assert!(unique.trusted() && unique.required == options.min_correlation_alone, "{unique:?}");
+    let error = pose_error(&camera_to_world(&unique.pose), &camera_to_world(&at(0.2, 0.0)));
+    assert!(error.translation_m < 0.04 && error.rotation_deg < 0.5, "{error:?}");
+    // Wallpaper, with as many hypotheses near a copy of the view one period along: that
+    // copy matches as well, so neither stands alone.
+    let both: Vec<WorldToCamera> = near(0.2).into_iter().chain(near(0.7)).collect();
+    let copies = relocalized(Wall::Wallpaper, &both);
+    assert!(!copies.passes(), "{copies:?}");
 }
 
 #[test]

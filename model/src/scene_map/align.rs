@@ -79,6 +79,13 @@ pub struct AlignmentOptions {
     /// far threshold 0.45): two copies 0.9-1.0 m off passed at 0.76 found so
     /// (docs/scene-map.md).
     pub min_correlation_around: f64,
+    /// The threshold for the search's best pose where none passes its own, if it stands
+    /// alone ([`stands_alone`]): the query's own measure of how well a wrong pose matches
+    /// it, where the room's calibration takes the highest over other images; by default the
+    /// bar near the solver's pose ([`AlignmentOptions::min_correlation`]). Base room b1
+    /// (thin-lined tiles, far threshold 0.42): 20 right poses refused at 0.26-0.42 stood
+    /// alone, no wrong one more than 6 cm off (docs/scene-map.md).
+    pub min_correlation_alone: f64,
     /// On a calibrated map ([`SceneMap::wrong_pose_correlation`]), the far threshold is the
     /// highest correlation a wrong pose reached there plus this margin, within
     /// [`AlignmentOptions::min_correlation`]..[`AlignmentOptions::min_correlation_far`]
@@ -119,6 +126,7 @@ impl Default for AlignmentOptions {
             min_correlation_far: 0.45,
             min_correlation_corroborated: 0.15,
             min_correlation_around: 0.45,
+            min_correlation_alone: 0.25,
             wrong_pose_margin: 0.1,
             settle_correlation: 0.45,
             near_m: 0.5,
@@ -939,6 +947,11 @@ fn descend_from(
             let finer = |start: &WorldToCamera| descend_below(map, query, *start, below, options);
             look_from(near.collect(), &finer, options.min_correlation_around, &mut aligned);
         }
+        // Still none passes: the room's bar is what wrong poses scored on other images,
+        // and this image's own descents say how well a wrong pose matches it.
+        if answer(&aligned, options).is_some_and(|best| !best.passes()) {
+            trust_if_alone(&mut aligned, options);
+        }
     }
     let first = answer(&aligned, options)?;
     if !first.passes() || first.rival.is_some() {
@@ -948,6 +961,42 @@ fn descend_from(
     look_from(beside.collect(), &rough, f64::NEG_INFINITY, &mut aligned);
     answer(&aligned, options).map(checked)
 }
+
+/// Lowers the bar of the best of `aligned` with [`AlignmentOptions::min_points_far`] map
+/// points in view to [`AlignmentOptions::min_correlation_alone`] where it
+/// [`stands_alone`].
+fn trust_if_alone(aligned: &mut [Alignment], options: &AlignmentOptions) {
+    let in_view = |a: &&Alignment| a.points >= options.min_points_far;
+    let best = aligned
+        .iter()
+        .enumerate()
+        .filter(|(_, a)| in_view(a))
+        .max_by(|(_, a), (_, b)| a.correlation.total_cmp(&b.correlation))
+        .map(|(index, _)| index);
+    let Some(best) = best else { return };
+    let others: Vec<&Alignment> = aligned.iter().filter(in_view).collect();
+    if stands_alone(&aligned[best], &others, options) {
+        aligned[best].required = aligned[best].required.min(options.min_correlation_alone);
+    }
+}
+
+/// Whether `best` stands alone among the descents that `landed` (each with enough of the
+/// map in view): at least [`ALONE_RETURNS`] of them came back to it, every distinct one
+/// scored under [`AlignmentOptions::rival_ratio`] times it (the ambiguity test's ratio), and
+/// it reaches [`AlignmentOptions::min_correlation_alone`]. The truth's basin is wide and
+/// nothing else in the room looks like the view: of base room b1's 65-69 descents per
+/// refused frame, 13-46 came back to its right poses, 0-9 to wrong ones, whose only
+/// exceptions were near misses 5-16 cm off (docs/scene-map.md).
+fn stands_alone(best: &Alignment, landed: &[&Alignment], options: &AlignmentOptions) -> bool {
+    let (returns, distinct): (Vec<&Alignment>, Vec<&Alignment>) =
+        landed.iter().partition(|a| !options.distinct(&a.pose, &best.pose));
+    best.correlation >= options.min_correlation_alone
+        && returns.len() >= ALONE_RETURNS
+        && distinct.iter().all(|a| a.correlation < options.rival_ratio * best.correlation)
+}
+
+/// Fewest descents that land on a pose for it to stand alone ([`stands_alone`]).
+const ALONE_RETURNS: usize = 10;
 
 /// A descent from the best turn of a rough search around `start` (the look beside a pose,
 /// the calibration's wrong starts); `None` when too few map points are in view.
@@ -1321,6 +1370,39 @@ mod tests {
             assert_eq!(ambiguous.pose, at(0.3, 0.0).pose);
             assert!(ambiguous.rival.is_some());
         }
+    }
+
+    #[test]
+    fn a_refused_pose_that_many_descents_return_to_and_nothing_rivals_is_trusted() {
+        let options = AlignmentOptions::default();
+        // Refused under a room's far threshold of 0.42: the pose at 0, ten descents back to
+        // it (within 10 cm), and a distinct one 0.6 m away.
+        let refused = |x: f64, correlation: f64| Alignment { required: 0.42, ..at(x, correlation) };
+        let landed = |best: f64, returns: usize, elsewhere: f64| {
+            let mut aligned: Vec<Alignment> =
+                (0..returns).map(|i| refused(0.005 * i as f64, best - 0.01 * i as f64)).collect();
+            aligned.push(refused(0.6, elsewhere));
+            trust_if_alone(&mut aligned, &options);
+            answer(&aligned, &options).unwrap()
+        };
+        let trusted = landed(0.35, 10, 0.2);
+        assert!(trusted.passes() && trusted.rival.is_none(), "{trusted:?}");
+        assert_eq!((trusted.pose, trusted.required), (at(0.0, 0.0).pose, 0.25));
+        for refused in [
+            // A distinct pose within the ambiguity test's ratio (0.85) of it.
+            landed(0.35, 10, 0.3),
+            // Nine descents back.
+            landed(0.35, 9, 0.2),
+            // Under the lowest bar, that near the solver's pose.
+            landed(0.24, 10, 0.0),
+        ] {
+            assert!(!refused.passes(), "{refused:?}");
+        }
+        // Descents with too little of the map in view do not count as returns.
+        let mut aligned: Vec<Alignment> = (0..10).map(|_| refused(0.0, 0.35)).collect();
+        aligned[1..].iter_mut().for_each(|a| a.points = options.min_points_far - 1);
+        trust_if_alone(&mut aligned, &options);
+        assert!(!answer(&aligned, &options).unwrap().passes());
     }
 
     #[test]

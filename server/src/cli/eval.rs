@@ -86,6 +86,7 @@ pub fn run(args: &EvalArgs) -> anyhow::Result<()> {
         options.alignment.min_correlation_far = required;
         options.alignment.min_correlation_corroborated = required;
         options.alignment.min_correlation_around = required;
+        options.alignment.min_correlation_alone = required;
     }
     if let Some(views) = args.retrieved_views {
         options.alignment.retrieved_views = views;
