@@ -83,8 +83,8 @@ pub struct AlignmentOptions {
     /// alone ([`stands_alone`]): the query's own measure of how well a wrong pose matches
     /// it, where the room's calibration takes the highest over other images; by default the
     /// bar near the solver's pose ([`AlignmentOptions::min_correlation`]). Base room b1
-    /// (thin-lined tiles, far threshold 0.42): 20 right poses refused at 0.26-0.42 stood
-    /// alone, no wrong one more than 6 cm off (docs/scene-map.md).
+    /// (thin-lined tiles, far threshold 0.42): 17 right poses refused at 0.26-0.42 pass so,
+    /// and one 5.6 cm off (docs/scene-map.md).
     pub min_correlation_alone: f64,
     /// On a calibrated map ([`SceneMap::wrong_pose_correlation`]), the far threshold is the
     /// highest correlation a wrong pose reached there plus this margin, within
@@ -651,12 +651,19 @@ impl Support<'_> {
         } else {
             by_support
         };
-        let weak = alignment.correlation < options.settle_correlation;
-        alignment.required_points = if supported && !weak {
-            options.min_points
-        } else {
-            options.min_points_far.max(options.min_points)
-        };
+        alignment.required_points = required_points(supported, alignment.correlation, options);
+    }
+}
+
+/// The map points in view that a pose of `correlation` needs: more where the image alone
+/// carries it (near none of the supports) or where it matches weakly
+/// ([`AlignmentOptions::min_points_far`]).
+fn required_points(supported: bool, correlation: f64, options: &AlignmentOptions) -> usize {
+    let weak = correlation < options.settle_correlation;
+    if supported && !weak {
+        options.min_points
+    } else {
+        options.min_points_far.max(options.min_points)
     }
 }
 
@@ -962,32 +969,31 @@ fn descend_from(
     answer(&aligned, options).map(checked)
 }
 
-/// Lowers the bar of the best of `aligned` with [`AlignmentOptions::min_points_far`] map
-/// points in view to [`AlignmentOptions::min_correlation_alone`] where it
-/// [`stands_alone`].
+/// Where the best of `aligned` [`stands_alone`], lowers its bar to
+/// [`AlignmentOptions::min_correlation_alone`], and asks of its view what a pose the
+/// network supports needs ([`required_points`]): standing alone is the query's own support.
 fn trust_if_alone(aligned: &mut [Alignment], options: &AlignmentOptions) {
-    let in_view = |a: &&Alignment| a.points >= options.min_points_far;
     let best = aligned
         .iter()
         .enumerate()
-        .filter(|(_, a)| in_view(a))
         .max_by(|(_, a), (_, b)| a.correlation.total_cmp(&b.correlation))
         .map(|(index, _)| index);
     let Some(best) = best else { return };
-    let others: Vec<&Alignment> = aligned.iter().filter(in_view).collect();
-    if stands_alone(&aligned[best], &others, options) {
-        aligned[best].required = aligned[best].required.min(options.min_correlation_alone);
+    if stands_alone(&aligned[best], aligned, options) {
+        let alone = &mut aligned[best];
+        alone.required = alone.required.min(options.min_correlation_alone);
+        alone.required_points = required_points(true, alone.correlation, options);
     }
 }
 
-/// Whether `best` stands alone among the descents that `landed` (each with enough of the
-/// map in view): at least [`ALONE_RETURNS`] of them came back to it, every distinct one
-/// scored under [`AlignmentOptions::rival_ratio`] times it (the ambiguity test's ratio), and
-/// it reaches [`AlignmentOptions::min_correlation_alone`]. The truth's basin is wide and
-/// nothing else in the room looks like the view: of base room b1's 65-69 descents per
-/// refused frame, 13-46 came back to its right poses, 0-9 to wrong ones, whose only
-/// exceptions were near misses 5-16 cm off (docs/scene-map.md).
-fn stands_alone(best: &Alignment, landed: &[&Alignment], options: &AlignmentOptions) -> bool {
+/// Whether `best` stands alone among the descents that `landed`: at least
+/// [`ALONE_RETURNS`] of them came back to it, every distinct one scored under
+/// [`AlignmentOptions::rival_ratio`] times it (the ambiguity test's ratio), and it reaches
+/// [`AlignmentOptions::min_correlation_alone`]. The truth's basin is wide and nothing else
+/// in the room looks like the view: of base room b1's 65-69 descents per refused frame,
+/// 13-46 came back to its right poses, 0-9 to wrong ones, whose only exceptions were near
+/// misses 5-16 cm off (docs/scene-map.md).
+fn stands_alone(best: &Alignment, landed: &[Alignment], options: &AlignmentOptions) -> bool {
     let (returns, distinct): (Vec<&Alignment>, Vec<&Alignment>) =
         landed.iter().partition(|a| !options.distinct(&a.pose, &best.pose));
     best.correlation >= options.min_correlation_alone
@@ -1398,11 +1404,18 @@ mod tests {
         ] {
             assert!(!refused.passes(), "{refused:?}");
         }
-        // Descents with too little of the map in view do not count as returns.
-        let mut aligned: Vec<Alignment> = (0..10).map(|_| refused(0.0, 0.35)).collect();
-        aligned[1..].iter_mut().for_each(|a| a.points = options.min_points_far - 1);
-        trust_if_alone(&mut aligned, &options);
-        assert!(!answer(&aligned, &options).unwrap().passes());
+        // Standing alone is support: a good match needs 1000 map points in view, a weak one
+        // 2000, as near the network's poses.
+        let seen = |correlation: f64, points: usize| {
+            let mut aligned: Vec<Alignment> = (0..10)
+                .map(|_| Alignment { points, required_points: 2000, ..refused(0.0, correlation) })
+                .collect();
+            trust_if_alone(&mut aligned, &options);
+            answer(&aligned, &options).unwrap()
+        };
+        assert!(seen(0.8, 1500).passes());
+        let weak = seen(0.35, 1500);
+        assert!(weak.scores_enough() && !weak.sees_enough(), "{weak:?}");
     }
 
     #[test]
