@@ -956,9 +956,7 @@ fn descend_from(
         }
         // Still none passes: the room's bar is what wrong poses scored on other images,
         // and this image's own descents say how well a wrong pose matches it.
-        if answer(&aligned, options).is_some_and(|best| !best.passes()) {
-            trust_if_alone(&mut aligned, options);
-        }
+        trust_if_alone(&mut aligned, options);
     }
     let first = answer(&aligned, options)?;
     if !first.passes() || first.rival.is_some() {
@@ -969,10 +967,13 @@ fn descend_from(
     answer(&aligned, options).map(checked)
 }
 
-/// Where the best of `aligned` [`stands_alone`], lowers its bar to
+/// Where none of `aligned` passes and the best [`stands_alone`], lowers its bar to
 /// [`AlignmentOptions::min_correlation_alone`], and asks of its view what a pose the
 /// network supports needs ([`required_points`]): standing alone is the query's own support.
 fn trust_if_alone(aligned: &mut [Alignment], options: &AlignmentOptions) {
+    if aligned.iter().any(Alignment::passes) {
+        return;
+    }
     let best = aligned
         .iter()
         .enumerate()
